@@ -1,0 +1,1 @@
+"""Formation companion: the per-vehicle flight software of the leader-follower swarm."""

@@ -1,0 +1,1 @@
+"""Software-in-the-loop world: quadrotor SITL with a PX4-like MAVLink endpoint, network router, batch sim."""
