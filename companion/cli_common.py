@@ -1,0 +1,53 @@
+"""What both command lines share: logging set-up, config loading and the exit-code policy."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from companion.config import ScenarioConfig, load
+from companion.errors import CompanionError, ConfigError
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging verbosity (default: INFO)",
+    )
+
+
+def setup_logging(level: str, tag: str) -> None:
+    """Configure the root logger once; `tag` (e.g. 'uav1') prefixes every line."""
+    logging.basicConfig(
+        level=getattr(logging, level),
+        format=f"%(asctime)s.%(msecs)03d {tag} %(levelname).1s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+        force=True,
+    )
+
+
+def load_config(path: str) -> ScenarioConfig:
+    return load(Path(path))
+
+
+def guarded(body: Callable[[], int]) -> int:
+    """Run a command body: a config/usage error is one line and exit 2; a known runtime error is
+    one line and exit 1; Ctrl-C is a clean exit 130."""
+    try:
+        return body()
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except CompanionError as exc:
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,331 @@
+"""Static obstacles of a scenario: signed distance and closest points (chi in eq. 12).
+
+Shapes work on points with 2 or 3 columns (scenario frame, NED). A planar shape (circle, 2-D box)
+only looks at (x, y), so in 3-D it is an infinite vertical prism, which is what a 2-D scenario flown
+at one altitude means. Sphere, finite cylinder and 3-D box need three columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.arrays import frozen_array
+
+if TYPE_CHECKING:
+    from companion.config import ScenarioConfig
+
+
+class Obstacle(Protocol):
+    """A closed set; `signed_distance` is negative inside, zero on the boundary."""
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+
+def _ball_distance(
+    q: NDArray[np.float64], center: NDArray[np.float64], r: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Signed distance to a ball and the closest boundary point, for points q (K, d)."""
+    diff = q - center
+    dist = np.linalg.norm(diff, axis=1)
+    # A point at the exact centre has no direction; any boundary point is closest.
+    safe = np.where(dist > 1e-12, dist, 1.0)[:, None]
+    unit = np.where(dist[:, None] > 1e-12, diff / safe, np.eye(q.shape[1])[0])
+    return dist - r, center + unit * r
+
+
+def _box_distance(
+    q: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Signed distance to an axis-aligned box and the closest boundary point."""
+    clamped = np.clip(q, lo, hi)
+    outside = np.linalg.norm(q - clamped, axis=1)
+    # Inside: distance to the nearest face, and the closest point is on that face.
+    to_lo, to_hi = q - lo, hi - q
+    face = np.minimum(to_lo, to_hi)
+    axis = np.argmin(face, axis=1)
+    inside_depth = face[np.arange(len(q)), axis]
+    is_inside = outside <= 0.0
+    closest = clamped.copy()
+    rows = np.nonzero(is_inside)[0]
+    if rows.size:
+        ax = axis[rows]
+        use_lo = to_lo[rows, ax] <= to_hi[rows, ax]
+        closest[rows, ax] = np.where(use_lo, lo[ax], hi[ax])
+    return np.where(is_inside, -inside_depth, outside), closest
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Circle:
+    """Disc in the horizontal plane; in 3-D an infinite vertical cylinder."""
+
+    center: NDArray[np.float64]  # (2,), m
+    radius: float  # m
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", frozen_array(self.center, (2,)))
+        if not self.radius > 0:
+            raise ValueError(f"radius must be > 0, got {self.radius}")
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _ball_distance(np.asarray(points)[:, :2], self.center, self.radius)[0]
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = np.array(points, dtype=np.float64)
+        p[:, :2] = _ball_distance(p[:, :2], self.center, self.radius)[1]
+        return p
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Sphere:
+    center: NDArray[np.float64]  # (3,), m, NED
+    radius: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", frozen_array(self.center, (3,)))
+        if not self.radius > 0:
+            raise ValueError(f"radius must be > 0, got {self.radius}")
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _ball_distance(np.asarray(points), self.center, self.radius)[0]
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _ball_distance(np.asarray(points, dtype=np.float64), self.center, self.radius)[1]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Box:
+    """Axis-aligned box; with 2-D bounds an infinite vertical prism."""
+
+    lo: NDArray[np.float64]  # (2,) or (3,), m
+    hi: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lo", frozen_array(self.lo, (None,)))
+        object.__setattr__(self, "hi", frozen_array(self.hi, self.lo.shape))
+        if self.lo.shape[0] not in (2, 3) or not np.all(self.lo < self.hi):
+            raise ValueError(f"box needs lo < hi in 2 or 3 axes, got {self.lo} .. {self.hi}")
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        k = self.lo.shape[0]
+        return _box_distance(np.asarray(points)[:, :k], self.lo, self.hi)[0]
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        k = self.lo.shape[0]
+        p = np.array(points, dtype=np.float64)
+        p[:, :k] = _box_distance(p[:, :k], self.lo, self.hi)[1]
+        return p
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Cylinder:
+    """Vertical cylinder between z_top and z_bottom (NED: z_top < z_bottom)."""
+
+    center: NDArray[np.float64]  # (2,), m
+    radius: float
+    z_top: float
+    z_bottom: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", frozen_array(self.center, (2,)))
+        if not (self.radius > 0 and self.z_top < self.z_bottom):
+            raise ValueError(f"bad cylinder r={self.radius} z=[{self.z_top}, {self.z_bottom}]")
+
+    def _parts(
+        self, points: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        p = np.array(points, dtype=np.float64)
+        d_r, c_xy = _ball_distance(p[:, :2], self.center, self.radius)
+        half = 0.5 * (self.z_bottom - self.z_top)
+        d_z = np.abs(p[:, 2] - 0.5 * (self.z_top + self.z_bottom)) - half
+        # Exact signed distance of an extruded disc (the usual 2-D "box" of radial and axial parts).
+        outside = np.hypot(np.maximum(d_r, 0.0), np.maximum(d_z, 0.0))
+        dist = np.where((d_r <= 0) & (d_z <= 0), np.maximum(d_r, d_z), outside)
+        xy_disc = np.where((d_r > 0)[:, None], c_xy, p[:, :2])  # clamp onto the disc
+        z_clamped = np.clip(p[:, 2], self.z_top, self.z_bottom)
+        inside = (d_r <= 0) & (d_z <= 0)
+        side_nearer = d_r > d_z  # inside: leave through the side or through a cap
+        mid = 0.5 * (self.z_top + self.z_bottom)
+        cap_z = np.where(p[:, 2] < mid, self.z_top, self.z_bottom)
+        closest = np.empty_like(p)
+        closest[:, :2] = np.where((inside & side_nearer)[:, None], c_xy, xy_disc)
+        closest[:, 2] = np.where(inside & ~side_nearer, cap_z, z_clamped)
+        return dist, closest
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self._parts(points)[0]
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self._parts(points)[1]
+
+
+def obstacles_from_config(cfg: ScenarioConfig) -> tuple[Obstacle, ...]:
+    """Build the shapes of `cfg.obstacles` (validated by `companion.config`)."""
+    shapes: list[Obstacle] = []
+    for ob in cfg.obstacles:
+        if ob.circle is not None:
+            shapes.append(Circle(np.array(ob.circle[:2]), ob.circle[2]))
+        elif ob.sphere is not None:
+            shapes.append(Sphere(np.array(ob.sphere[:3]), ob.sphere[3]))
+        elif ob.cylinder is not None:
+            c = ob.cylinder
+            if len(c) == 5:
+                shapes.append(Cylinder(np.array(c[:2]), c[2], c[3], c[4]))
+            else:
+                shapes.append(Circle(np.array(c[:2]), c[2]))
+        elif ob.box is not None:
+            half = len(ob.box) // 2
+            shapes.append(Box(np.array(ob.box[:half]), np.array(ob.box[half:])))
+    return tuple(shapes)
+
+
+def min_signed_distance(
+    obstacles: tuple[Obstacle, ...], points: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Clearance of each point to the nearest obstacle, (K,); +inf with no obstacles."""
+    pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if not obstacles:
+        return np.full(len(pts), np.inf)
+    return np.min([ob.signed_distance(pts) for ob in obstacles], axis=0)
+
+
+def min_along(ob: Obstacle, directions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """min over the obstacle of a . x for each row a of `directions` (R, dim) -> (R,); -inf
+    where unbounded.
+
+    An obstacle with min_along(a) >= b lies entirely in {x : a . x >= b}, i.e. is excluded by the
+    half-space a . x <= b. Planar shapes (circle, 2-D box) are unbounded along z.
+    """
+    a = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+    planar = isinstance(ob, Circle) or isinstance(ob, Box) and ob.lo.shape[0] == 2
+    unbounded = np.zeros(len(a), dtype=bool)
+    if planar and a.shape[1] == 3:
+        unbounded = np.abs(a[:, 2]) > 1e-12
+        a = a[:, :2]
+    if isinstance(ob, Circle | Sphere):
+        out = a @ ob.center - ob.radius * np.linalg.norm(a, axis=1)
+    elif isinstance(ob, Box):
+        out = np.sum(np.minimum(a * ob.lo, a * ob.hi), axis=1)
+    elif isinstance(ob, Cylinder):
+        axial = np.minimum(a[:, 2] * ob.z_top, a[:, 2] * ob.z_bottom)
+        out = a[:, :2] @ ob.center - ob.radius * np.linalg.norm(a[:, :2], axis=1) + axial
+    else:
+        raise TypeError(f"unknown obstacle type {type(ob).__name__}")
+    return np.where(unbounded, -np.inf, out)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ObstacleField:
+    """All obstacles of a scenario, with fast batched clearance queries.
+
+    Round shapes (circles, spheres) are stacked into arrays and answered in closed form — for
+    points and for whole segments, without sampling; other shapes fall back to their own
+    `signed_distance` (segments then sampled every `sample_m`).
+    """
+
+    obstacles: tuple[Obstacle, ...]
+    circle_c: NDArray[np.float64]  # (C, 2)
+    circle_r: NDArray[np.float64]  # (C,)
+    sphere_c: NDArray[np.float64]  # (S, 3)
+    sphere_r: NDArray[np.float64]  # (S,)
+    others: tuple[Obstacle, ...]
+    sample_m: float = 0.05
+
+    @classmethod
+    def of(cls, obstacles: tuple[Obstacle, ...], sample_m: float = 0.05) -> ObstacleField:
+        circles = [o for o in obstacles if isinstance(o, Circle)]
+        spheres = [o for o in obstacles if isinstance(o, Sphere)]
+        others = tuple(o for o in obstacles if not isinstance(o, Circle | Sphere))
+        return cls(
+            obstacles,
+            np.array([o.center for o in circles]).reshape(-1, 2),
+            np.array([o.radius for o in circles]),
+            np.array([o.center for o in spheres]).reshape(-1, 3),
+            np.array([o.radius for o in spheres]),
+            others,
+            sample_m,
+        )
+
+    def clearance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Signed distance of each point to the nearest obstacle, (K,); +inf with none."""
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        out = np.full(len(p), np.inf)
+        if len(self.circle_r):
+            d = np.sqrt(((p[:, None, :2] - self.circle_c[None]) ** 2).sum(-1)) - self.circle_r
+            out = np.minimum(out, d.min(axis=1))
+        if len(self.sphere_r):
+            d = np.sqrt(((p[:, None, :3] - self.sphere_c[None]) ** 2).sum(-1)) - self.sphere_r
+            out = np.minimum(out, d.min(axis=1))
+        for ob in self.others:
+            out = np.minimum(out, ob.signed_distance(p))
+        return out
+
+    def segment_clearance(
+        self, a: NDArray[np.float64], b: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """Minimum clearance along each segment a[k] -> b[k], (K,)."""
+        a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
+        out = np.full(len(a), np.inf)
+        for centers, radii, k in (
+            (self.circle_c, self.circle_r, 2),
+            (self.sphere_c, self.sphere_r, 3),
+        ):
+            if len(radii):
+                out = np.minimum(out, _segment_ball_clearance(a[:, :k], b[:, :k], centers, radii))
+        if self.others:
+            length = np.linalg.norm(b - a, axis=1)
+            n = max(2, int(np.ceil(length.max(initial=0.0) / self.sample_m)) + 1)
+            s = np.linspace(0.0, 1.0, n)
+            pts = (a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]).reshape(-1, a.shape[1])
+            # Clearance is 1-Lipschitz along the segment: half a sample spacing below the sampled
+            # minimum is a guaranteed lower bound, so sampling never overstates clearance.
+            slack = 0.5 * length / (n - 1)
+            for ob in self.others:
+                sampled = ob.signed_distance(pts).reshape(len(a), n).min(axis=1)
+                out = np.minimum(out, sampled - slack)
+        return out
+
+
+def _segment_ball_clearance(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    centers: NDArray[np.float64],
+    radii: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Exact min over each segment of the distance to the balls' surfaces, (K,)."""
+    ab = (b - a)[:, None, :]  # (K, 1, k)
+    ac = centers[None, :, :] - a[:, None, :]  # (K, B, k)
+    denom = np.maximum((ab**2).sum(-1), 1e-18)
+    s = np.clip((ac * ab).sum(-1) / denom, 0.0, 1.0)  # (K, B)
+    closest = s[..., None] * ab - ac
+    return (np.sqrt((closest**2).sum(-1)) - radii[None, :]).min(axis=1)
+
+
+def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """d clearance / d point for each point, (K, dim): the unit vector away from the nearest
+    obstacle — closed form when that is a round shape, central differences otherwise."""
+    p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if field.others or (len(field.circle_r) and len(field.sphere_r)):
+        h = 1e-6
+        grad = np.empty_like(p)
+        for k in range(p.shape[1]):
+            e = np.zeros(p.shape[1])
+            e[k] = h
+            grad[:, k] = (field.clearance(p + e) - field.clearance(p - e)) / (2 * h)
+        return grad
+    centers, k = (field.circle_c, 2) if len(field.circle_r) else (field.sphere_c, 3)
+    grad = np.zeros_like(p)
+    if len(centers) == 0:
+        return grad
+    diff = p[:, None, :k] - centers[None]  # (K, B, k)
+    dist = np.sqrt((diff**2).sum(-1))
+    radii = field.circle_r if k == 2 else field.sphere_r
+    near = np.argmin(dist - radii, axis=1)
+    rows = np.arange(len(p))
+    grad[:, :k] = diff[rows, near] / np.maximum(dist[rows, near], 1e-12)[:, None]
+    return grad

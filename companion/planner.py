@@ -1,0 +1,549 @@
+"""The leader's online planner: guidance path (12), Safe Flight Corridor (13)-(14) and the
+multi-segment Bezier QP (16) that also chooses the formation size d_k.
+
+One replan:
+1. guidance path from the current reference position to the global goal (roadmap + string
+   pulling), waypoints optimised with eq. (12), cut to the local horizon as exactly M legs;
+2. one corridor cell per leg (eq. 13);
+3. the QP over all control points P and d_k (eq. 16 with the cell assignment fixed: leg m's cell
+   holds segment m): min lambda_traj J_jerk(P) + lambda_form (d_k - d_nom)^2 subject to the start
+   state (position, velocity, acceleration of the current reference: C2 across replans), the local
+   goal at rest, C3 joints, every control point of segment m in cell m tightened (eq. 14), bounds on
+   velocity, acceleration and jerk via hodograph control points, and d_min <= d_k <= d_nom.
+
+Tightening. Eq. (14) shrinks every face by zeta d_k (unit normals: A P + zeta d_k <= c). While the
+size is still moving from d_{k-1} toward d_k, the followers sit at the current d_r(t), so each
+segment is also tightened by d_r at its two ends (d_r(t) is affine in d_k for a fixed transition
+shape, and monotone, so the ends bound it). Plus a small margin that absorbs the solver tolerance;
+after every solve the excursion of the control points is measured and the plan refused beyond 1 mm.
+
+The QP keeps one sparsity pattern per problem shape (M, n, dim, faces per cell) and OSQP is set up
+once for it; every replan only pushes new values, built with vectorised index arithmetic.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.bezier import derivative_matrix, jerk_cost_matrix, third_difference_cost_matrix
+from companion.config import ScenarioConfig
+from companion.corridor import Corridor, build_corridor
+from companion.errors import PlanningError
+from companion.formation import (
+    FilterSizeTransition,
+    PolynomialSizeTransition,
+    SizeTransition,
+    continue_transition,
+    transition_duration,
+)
+from companion.obstacles import ObstacleField, obstacles_from_config
+from companion.params import Layout, PlanParams
+from companion.path import (
+    CostToGo,
+    Roadmap,
+    cut_horizon,
+    guidance_path,
+    optimize_waypoints,
+    reuse_route,
+    truncate,
+)
+from companion.qp import INFINITY, QpPattern, QpSolver
+
+MAX_EXCURSION_M = 1e-3  # a plan whose control points leave a tightened cell by more is refused
+MIN_SEGMENT_S = 0.3
+TIME_SCALE = 0.65  # legs are timed at this fraction of the top speed (ramp up, ramp down)
+# Infeasible QPs are retried: (fraction of the first leg kept as its own segment, duration
+# stretch). The start state fixes the first three control points, which a long first segment
+# pushes far along the current velocity — across a narrow cell when the route turns; a short
+# first segment fixes that. Longer durations lower speeds, accelerations and jerks.
+RETRIES = ((None, 1.0), (0.3, 1.0), (0.3, 1.4), (0.12, 1.0), (None, 1.4), (0.3, 2.0))
+FRESH_ROUTE_EVERY = 5  # replans between full roadmap searches
+
+
+@dataclass(frozen=True, slots=True)
+class PlanStats:
+    path_ms: float
+    corridor_ms: float
+    qp_ms: float
+    total_ms: float
+    iterations: int
+    max_excursion_m: float  # worst control-point excursion from its tightened cell
+    retries: int
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Plan:
+    """One certified replan: s(t) and everything it was derived from."""
+
+    params: PlanParams
+    corridor: Corridor  # untightened cells, one per segment
+    tightened: Corridor  # cells shrunk by zeta d_k (eq. 14)
+    path: NDArray[np.float64]  # (L+1, dim) optimised waypoints of the whole guidance path
+    d_k: float
+    local_goal: NDArray[np.float64]  # (dim,)
+    final: bool  # the local goal is the global goal
+    stats: PlanStats
+
+
+# --- the QP's fixed structure ------------------------------------------------------------------
+
+
+class TrajectoryQp:
+    """Index arithmetic of the planner QP for one shape; values are filled per replan.
+
+    Variables x = [P (M, n+1, dim) in C order, d_k, delta (M,)]: delta_m is how far cell m is
+    shrunk, delta_m >= alpha_ms + beta_ms d_k for each size sample s — one auxiliary per segment
+    instead of repeating every corridor row per sample (3x fewer rows, far fewer ADMM
+    iterations). Constraint blocks, in row order: boundary (start p, v, a; goal p, v, a), C3
+    joints, corridor (cell m, face r, control point j), shrink samples (m, s), velocity /
+    acceleration / jerk hodographs, d bounds.
+    """
+
+    SIZE_SAMPLES = 3  # zeta d_k, d_r at the segment start, d_r at the segment end
+
+    def __init__(self, segments: int, degree: int, dim: int, faces: int) -> None:
+        self.M, self.n, self.dim, self.R = segments, degree, dim, faces
+        M, n, D, R, S = segments, degree, dim, faces, self.SIZE_SAMPLES
+        self.n_p = M * (n + 1) * D
+        self.d_index = self.n_p
+        self.delta_index = self.n_p + 1 + np.arange(M)
+        pid = np.arange(self.n_p).reshape(M, n + 1, D)
+        rows: list[NDArray[np.int64]] = []
+        cols: list[NDArray[np.int64]] = []
+        row = 0
+
+        def add(r: NDArray[np.int64], c: NDArray[np.int64]) -> None:
+            rows.append(r.ravel())
+            cols.append(c.ravel())
+
+        # boundary: start order r uses P[0, 0..r], end order r uses P[M-1, n-r..n]
+        self.boundary_rows = []
+        for side in ("start", "end"):
+            for order in range(3):
+                for k in range(D):
+                    js = np.arange(order + 1) if side == "start" else np.arange(n - order, n + 1)
+                    seg = 0 if side == "start" else M - 1
+                    add(np.full(len(js), row), pid[seg, js, k])
+                    self.boundary_rows.append((side, order, k, row))
+                    row += 1
+        # joints: p_m^(r)(T_m) - p_{m+1}^(r)(0) = 0, r = 0..3
+        self.joint_start = row
+        for m in range(M - 1):
+            for order in range(4):
+                for k in range(D):
+                    end_js, start_js = np.arange(n - order, n + 1), np.arange(order + 1)
+                    add(
+                        np.full(2 * (order + 1), row),
+                        np.concatenate([pid[m, end_js, k], pid[m + 1, start_js, k]]),
+                    )
+                    row += 1
+        self.n_joint = row - self.joint_start
+        # corridor rows (m, r, j): dim entries of P[m, j] then delta_m
+        n_corr = M * R * (n + 1)
+        corr_rows = row + np.arange(n_corr).reshape(M, R, n + 1)
+        p_cols = np.broadcast_to(pid[:, None, :, :], (M, R, n + 1, D))
+        s_cols = np.broadcast_to(self.delta_index[:, None, None, None], (M, R, n + 1, 1))
+        add(
+            np.repeat(corr_rows[..., None], D + 1, axis=-1),
+            np.concatenate([p_cols, s_cols], axis=-1),
+        )
+        row += n_corr
+        # shrink samples (m, s): beta_ms d_k - delta_m <= -alpha_ms
+        shrink_rows = row + np.arange(M * S).reshape(M, S)
+        add(
+            np.repeat(shrink_rows[..., None], 2, axis=-1),
+            np.stack(
+                [np.full((M, S), self.d_index), np.broadcast_to(self.delta_index[:, None], (M, S))],
+                -1,
+            ),
+        )
+        row += M * S
+        # hodographs of order 1..3: control point i uses P[m, i..i+r]
+        self.hodo_start = row
+        self.hodo_blocks = []
+        for order in (1, 2, 3):
+            cnt = n + 1 - order
+            r_idx = row + np.arange(M * cnt * D).reshape(M, cnt, D)
+            js = np.arange(cnt)[:, None] + np.arange(order + 1)[None, :]  # (cnt, order+1)
+            c_idx = pid[:, js, :]  # (M, cnt, order+1, D)
+            add(
+                np.broadcast_to(r_idx[:, :, None, :], (M, cnt, order + 1, D)).transpose(0, 1, 3, 2),
+                c_idx.transpose(0, 1, 3, 2),
+            )
+            self.hodo_blocks.append((order, row, cnt))
+            row += M * cnt * D
+        self.d_row = row
+        add(np.array([row]), np.array([self.d_index]))
+        row += 1
+        self.m_rows = row
+        # cost: upper triangle of each (n+1)x(n+1) block per (segment, axis), and d
+        iu, ju = np.triu_indices(n + 1)
+        self._iu, self._ju = iu, ju
+        p_r = pid[:, iu, :]  # (M, T, D)
+        p_c = pid[:, ju, :]
+        self.pattern = QpPattern(
+            n=self.n_p + 1 + M,
+            m=self.m_rows,
+            p_rows=np.concatenate([p_r.transpose(0, 2, 1).ravel(), [self.d_index]]).astype(
+                np.int64
+            ),
+            p_cols=np.concatenate([p_c.transpose(0, 2, 1).ravel(), [self.d_index]]).astype(
+                np.int64
+            ),
+            a_rows=np.concatenate(rows).astype(np.int64),
+            a_cols=np.concatenate(cols).astype(np.int64),
+        )
+        self._unit_d = {r: derivative_matrix(n, r, 1.0) for r in range(4)}
+
+    def _start_points(self, start: NDArray[np.float64], T0: float) -> NDArray[np.float64]:
+        """P_0, P_1, P_2 of segment 0 implied by the start p, v, a (Bezier endpoint derivatives)."""
+        n = self.n
+        p0, v0, a0 = start
+        p1 = p0 + v0 * T0 / n
+        p2 = 2 * p1 - p0 + a0 * T0**2 / (n * (n - 1))
+        return np.stack([p0, p1, p2])
+
+    def values(
+        self,
+        durations: NDArray[np.float64],
+        start: NDArray[np.float64],
+        goal: NDArray[np.float64],
+        A: NDArray[np.float64],
+        b: NDArray[np.float64],
+        size_alpha: NDArray[np.float64],
+        size_beta: NDArray[np.float64],
+        limits: tuple[float, float, float],
+        d_bounds: tuple[float, float],
+        d_nom: float,
+        jerk_weight: float,
+        size_weight: float,
+        exact_jerk: bool,
+    ) -> tuple[NDArray[np.float64], ...]:
+        """(P values, q, A values, l, u) in pattern order.
+
+        A (M, R, dim) and b (M, R) are the padded cells (zero rows with b = +inf are padding);
+        the tightening of sample s on segment m is size_alpha[m, s] + size_beta[m, s] d_k.
+        """
+        M, n, D, R, S = self.M, self.n, self.dim, self.R, self.SIZE_SAMPLES
+        T = durations
+        parts: list[NDArray[np.float64]] = []
+        lo, hi = [], []
+        for side, order, k, _ in self.boundary_rows:
+            dm = self._unit_d[order] / (T[0] if side == "start" else T[-1]) ** order
+            if side == "start":
+                parts.append(dm[0, : order + 1])
+                target = start[order, k]
+            else:
+                parts.append(dm[-1, n - order :])
+                target = goal[k] if order == 0 else 0.0
+            lo.append(target)
+            hi.append(target)
+        for m in range(M - 1):
+            for order in range(4):
+                end = self._unit_d[order][-1, n - order :] / T[m] ** order
+                beg = self._unit_d[order][0, : order + 1] / T[m + 1] ** order
+                v = np.concatenate([end, -beg])
+                parts.extend([v] * D)
+        lo.extend([0.0] * self.n_joint)
+        hi.extend([0.0] * self.n_joint)
+        corr = np.empty((M, R, n + 1, D + 1))
+        corr[..., :D] = A[:, :, None, :]
+        corr[..., D] = np.where(b < INFINITY / 2, 1.0, 0.0)[:, :, None]  # padding rows: 0 <= inf
+        parts.append(corr.ravel())
+        corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))
+        shrink = np.stack([size_beta, -np.ones((M, S))], axis=-1)
+        parts.append(shrink.ravel())
+        lo_arr = [np.array(lo), np.full(corr_u.size + M * S, -INFINITY)]
+        hi_arr = [np.array(hi), corr_u.ravel(), -size_alpha.ravel()]
+        # The start state fixes P_0..P_2 of segment 0, hence its first hodograph points; where
+        # those already exceed a limit (a conservative bound: the inherited state itself is
+        # within limits), the bound is widened to them, or no plan could ever continue it.
+        head = self._start_points(start, T[0])  # (3, dim)
+        for (order, _row, cnt), lim in zip(self.hodo_blocks, limits):
+            unit = self._unit_d[order]  # (n+1-order, n+1); row i non-zero on i..i+order
+            band = np.stack([unit[i, i : i + order + 1] for i in range(cnt)])  # (cnt, order+1)
+            vals = band[None, :, None, :] / (T[:, None, None, None] ** order)  # (M, cnt, 1, r+1)
+            parts.append(np.broadcast_to(vals, (M, cnt, D, order + 1)).ravel())
+            bound = np.full((M, cnt, D), lim)
+            fixed = max(0, 3 - order)  # hodograph points of segment 0 that use only P_0..P_2
+            if fixed:
+                forced = (
+                    np.abs(np.stack([band[i] @ head[i : i + order + 1] for i in range(fixed)]))
+                    / T[0] ** order
+                )
+                bound[0, :fixed] = np.maximum(lim, forced * (1 + 1e-9) + 1e-9)
+            lo_arr.append(-bound.ravel())
+            hi_arr.append(bound.ravel())
+        parts.append(np.array([1.0]))
+        lo_arr.append(np.array([d_bounds[0]]))
+        hi_arr.append(np.array([d_bounds[1]]))
+
+        if exact_jerk:
+            H = jerk_cost_matrix(n, 1.0)[None] / T[:, None, None] ** 5  # (M, n+1, n+1)
+        else:
+            H = np.broadcast_to(third_difference_cost_matrix(n), (M, n + 1, n + 1))
+        h_up = 2.0 * jerk_weight * H[:, self._iu, self._ju]  # (M, tri)
+        p_vals = np.concatenate(
+            [np.repeat(h_up[:, None, :], D, axis=1).ravel(), [2.0 * size_weight]]
+        )
+        q = np.zeros(self.n_p + 1 + M)
+        q[self.d_index] = -2.0 * size_weight * d_nom
+        return p_vals, q, np.concatenate(parts), np.concatenate(lo_arr), np.concatenate(hi_arr)
+
+
+# --- the planner ---------------------------------------------------------------------------------
+
+
+def _world_bounds(
+    cfg: ScenarioConfig, margin: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Box holding start, goal and every obstacle's (x, y[, z]) extent, plus a margin."""
+    dim = cfg.swarm.dim
+    pts = [np.asarray(cfg.swarm.start, float), np.asarray(cfg.swarm.goal, float)]
+    for ob in cfg.obstacles:
+        if ob.circle is not None or ob.cylinder is not None:
+            c = ob.circle if ob.circle is not None else ob.cylinder
+            assert c is not None
+            r = c[2]
+            lo_hi = [np.array([c[0] - r, c[1] - r]), np.array([c[0] + r, c[1] + r])]
+        elif ob.sphere is not None:
+            c3, r = np.asarray(ob.sphere[:3]), ob.sphere[3]
+            lo_hi = [c3 - r, c3 + r]
+        else:
+            assert ob.box is not None
+            half = len(ob.box) // 2
+            lo_hi = [np.asarray(ob.box[:half]), np.asarray(ob.box[half:])]
+        for p in lo_hi:
+            q = np.asarray(cfg.swarm.start, float).copy()
+            q[: min(dim, len(p))] = p[:dim]
+            pts.append(q)
+    arr = np.array(pts)
+    return arr.min(axis=0) - margin, arr.max(axis=0) + margin
+
+
+def _split_first_leg(path: NDArray[np.float64], fraction: float | None) -> NDArray[np.float64]:
+    """The path with an extra vertex `fraction` of the way along its first leg."""
+    if fraction is None or len(path) < 2:
+        return path
+    return np.insert(path, 1, path[0] + fraction * (path[1] - path[0]), axis=0)
+
+
+class Planner:
+    """Replans the leader's trajectory and formation size; owns its roadmap and QP solvers."""
+
+    def __init__(self, cfg: ScenarioConfig) -> None:
+        self.cfg = cfg
+        pc, f = cfg.planner, cfg.formation
+        self.dim = cfg.swarm.dim
+        self.layout = Layout(pc.segments, pc.degree, self.dim, f.size_model)
+        self.field = ObstacleField.of(obstacles_from_config(cfg))
+        self.goal = np.asarray(cfg.swarm.goal, dtype=np.float64)
+        # Legs keep room for the smallest formation; wide passages (nominal size) are preferred.
+        r = cfg.swarm.vehicle_radius_m
+        self.path_clearance = pc.zeta * f.d_min_m + r
+        self.preferred_clearance = pc.zeta * f.d_nom_m + r
+        self.speed = cfg.plan_speed_mps
+        self._solvers: dict[int, tuple[TrajectoryQp, QpSolver]] = {}
+        self._last_route: NDArray[np.float64] | None = None
+        if f.size_model == "polynomial":
+            self._poly_duration = transition_duration(f.d_min_m, f.d_nom_m, f.size_rate_mps)
+
+    @cached_property
+    def roadmap(self) -> Roadmap:
+        lo, hi = _world_bounds(self.cfg, margin=2.0 * self.cfg.formation.d_nom_m + 1.0)
+        if self.dim == 2:
+            res = self.cfg.planner.grid_resolution_m
+        else:  # a 3-D lattice at the 2-D resolution would be needlessly dense
+            res = max(
+                self.cfg.planner.grid_resolution_m, float(np.prod(hi - lo) / 12_000) ** (1 / 3)
+            )
+        return Roadmap.build(self.field, lo, hi, res, self.path_clearance, self.preferred_clearance)
+
+    @cached_property
+    def cost_to_go(self) -> CostToGo:
+        return CostToGo.build(self.roadmap, self.goal)
+
+    def _route(self, p: NDArray[np.float64], replan: int) -> NDArray[np.float64]:
+        """W_ini: the global route from p. Consecutive replans continue the previous route (the
+        leader flies along it), which spares the roadmap search; a fresh search runs every
+        `FRESH_ROUTE_EVERY` replans, or when the previous route is out of sight."""
+        if self._last_route is not None and replan % FRESH_ROUTE_EVERY != 0:
+            route = reuse_route(self._last_route, p, self.field, self.path_clearance)
+            if route is not None:
+                self._last_route = route
+                return route
+        self._last_route = guidance_path(self.roadmap, self.cost_to_go, p)
+        return self._last_route
+
+    def initial_size(self, t0: float) -> SizeTransition:
+        """The size before the first plan: nominal, at rest."""
+        d = self.cfg.formation.d_nom_m
+        if self.cfg.formation.size_model == "filter":
+            return FilterSizeTransition.hold(d, t0, self.cfg.formation.tau_d_s)
+        return PolynomialSizeTransition.hold(d, t0, self._poly_duration)
+
+    def _next_size(self, size: SizeTransition, t0: float, d_k: float) -> SizeTransition:
+        if isinstance(size, FilterSizeTransition):
+            return continue_transition(size, t0, d_k)
+        return continue_transition(size, t0, d_k, duration=self._poly_duration)
+
+    def _size_affine(
+        self, size: SizeTransition, t0: float, times: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """d_r(t) = alpha(t) + beta(t) d_k for the transition the plan would start (any shape
+        is affine in its target): evaluated at `times`."""
+        f = self.cfg.formation
+        at_min = self._next_size(size, t0, f.d_min_m)
+        at_nom = self._next_size(size, t0, f.d_nom_m)
+        v_min = np.asarray(at_min.eval(times), dtype=np.float64)
+        v_nom = np.asarray(at_nom.eval(times), dtype=np.float64)
+        if f.d_nom_m == f.d_min_m:
+            return v_nom, np.zeros_like(v_nom)
+        beta = (v_nom - v_min) / (f.d_nom_m - f.d_min_m)
+        return v_min - beta * f.d_min_m, beta
+
+    def _solver(self, faces: int) -> tuple[TrajectoryQp, QpSolver]:
+        faces = int(4 * np.ceil(faces / 4))  # few distinct shapes -> few OSQP set-ups
+        if faces not in self._solvers:
+            qp = TrajectoryQp(self.layout.segments, self.layout.degree, self.dim, faces)
+            self._solvers[faces] = (qp, QpSolver(qp.pattern))
+        return self._solvers[faces]
+
+    def plan(
+        self,
+        t0: float,
+        start: NDArray[np.float64],
+        size: SizeTransition | None = None,
+        replan: int = 0,
+    ) -> Plan:
+        """Replan from the reference state `start` = [p, v, a] (3, dim) at time t0.
+
+        Raises `PlanningError` when no certified plan exists (the caller keeps its last plan).
+        """
+        t_begin = time.perf_counter()
+        pc, f = self.cfg.planner, self.cfg.formation
+        start = np.asarray(start, dtype=np.float64)
+        if start.shape != (3, self.dim) or not np.all(np.isfinite(start)):
+            raise PlanningError(f"start state must be finite (3, {self.dim}), got {start.tolist()}")
+        size = size if size is not None else self.initial_size(t0)
+
+        # Eq. (12) between the start and the local goal region: waypoints past the horizon do
+        # not shape this replan, so they are not optimised.
+        path = truncate(self._route(start[0], replan), pc.horizon_m)
+        path = optimize_waypoints(
+            path,
+            self.field,
+            pc.smooth_weight,
+            pc.clearance_weight,
+            self.preferred_clearance,
+            self.path_clearance,
+        )
+        t_path = time.perf_counter()
+        corridor_ms = 0.0
+        limits = (self.speed, pc.max_acc_mps2, pc.max_jerk_mps3)
+        last_error: PlanningError | None = None
+        qp_ms, iterations = 0.0, 0
+        for attempt, (split, stretch) in enumerate(RETRIES[: pc.max_retries + 1]):
+            legs, _ = cut_horizon(_split_first_leg(path, split), pc.horizon_m, pc.segments)
+            t_c = time.perf_counter()
+            corridor = build_corridor(legs, self.field, pc.box_inflation_m)
+            corridor_ms += (time.perf_counter() - t_c) * 1e3
+            qp, solver = self._solver(corridor.max_faces)
+            A, b = self._padded(corridor, qp.R)
+            lengths = np.linalg.norm(np.diff(legs, axis=0), axis=1)
+            durations = np.maximum(lengths / (TIME_SCALE * self.speed), MIN_SEGMENT_S) * stretch
+            ends = t0 + np.concatenate([[0.0], np.cumsum(durations)])
+            alpha_e, beta_e = self._size_affine(size, t0, ends)
+            alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)
+            beta = np.stack([np.full(pc.segments, pc.zeta), beta_e[:-1], beta_e[1:]], axis=1)
+            # The first segment starts at the current state, which the previous plan certified:
+            # its start sample repeats the zeta d_k row instead of a constant it cannot change.
+            alpha[0, 1], beta[0, 1] = 0.0, pc.zeta
+            alpha = alpha + pc.margin_m
+            try:
+                values = qp.values(
+                    durations,
+                    start,
+                    legs[-1],
+                    A,
+                    b,
+                    alpha,
+                    beta,
+                    limits,
+                    (f.d_min_m, f.d_nom_m),
+                    f.d_nom_m,
+                    pc.jerk_weight,
+                    pc.size_weight,
+                    pc.jerk_cost == "exact",
+                )
+                res = solver.solve(*values)
+            except PlanningError as exc:
+                last_error = exc
+                continue
+            qp_ms += res.solve_ms
+            iterations += res.iterations
+            P = res.x[: qp.n_p].reshape(self.layout.control_points_shape)
+            d_k = float(np.clip(res.x[qp.d_index], f.d_min_m, f.d_nom_m))
+            excursion = self._excursion(P, A, b, alpha - pc.margin_m, beta, d_k)
+            if excursion > MAX_EXCURSION_M:
+                last_error = PlanningError(
+                    f"solution leaves its tightened cell by {excursion * 1e3:.2f} mm"
+                )
+                continue
+            params = PlanParams(replan, t0, durations, P, self._next_size(size, t0, d_k))
+            t_end = time.perf_counter()
+            stats = PlanStats(
+                path_ms=(t_path - t_begin) * 1e3,
+                corridor_ms=corridor_ms,
+                qp_ms=qp_ms,
+                total_ms=(t_end - t_begin) * 1e3,
+                iterations=iterations,
+                max_excursion_m=excursion,
+                retries=attempt,
+            )
+            return Plan(
+                params,
+                corridor,
+                corridor.shrunk(pc.zeta * d_k),
+                path,
+                d_k,
+                legs[-1],
+                bool(np.allclose(legs[-1], self.goal)),
+                stats,
+            )
+        raise PlanningError(
+            f"replan {replan} at t={t0:.2f}s infeasible after {pc.max_retries} retries "
+            f"(shorter first segment, longer durations): {last_error}"
+        )
+
+    @staticmethod
+    def _padded(corridor: Corridor, faces: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        M = len(corridor.polytopes)
+        dim = corridor.polytopes[0].dim
+        A = np.zeros((M, faces, dim))
+        b = np.full((M, faces), INFINITY)
+        for m, cell in enumerate(corridor.polytopes):
+            k = cell.A.shape[0]
+            A[m, :k], b[m, :k] = cell.A, cell.b
+        return A, b
+
+    @staticmethod
+    def _excursion(
+        P: NDArray[np.float64],
+        A: NDArray[np.float64],
+        b: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+        d_k: float,
+    ) -> float:
+        """Worst amount by which a control point leaves its cell tightened by every size sample."""
+        lhs = np.einsum("mrd,mjd->mrj", A, P)  # (M, R, n+1)
+        shrink = (alpha + beta * d_k).max(axis=1)  # (M,)
+        real = b < INFINITY / 2
+        over = lhs - (b - shrink[:, None])[:, :, None]
+        return float(np.max(np.where(real[:, :, None], over, -np.inf)))

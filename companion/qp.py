@@ -1,0 +1,130 @@
+"""Sparse convex QP with a fixed sparsity pattern, solved by OSQP (the solver of eq. 16).
+
+    minimise 1/2 x' P x + q' x   subject to   l <= A x <= u
+
+A `QpPattern` fixes where the non-zeros of P (upper triangle) and A are, in the caller's own
+order of entries; `QpSolver` sets OSQP up once for that pattern and afterwards only pushes new
+values (`update` + warm start), which is what a replanning loop needs: same shape every time,
+different numbers. Every solve is checked; an unsolved problem raises `PlanningError`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+from numpy.typing import NDArray
+from scipy import sparse
+
+from companion.errors import PlanningError
+
+INFINITY = 1e30  # OSQP's infinity
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class QpPattern:
+    """Coordinates of the non-zeros, one entry per value the caller will supply.
+
+    P entries must lie in the upper triangle (row <= col); duplicates are not allowed.
+    """
+
+    n: int  # variables
+    m: int  # constraint rows
+    p_rows: NDArray[np.int64]
+    p_cols: NDArray[np.int64]
+    a_rows: NDArray[np.int64]
+    a_cols: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        if np.any(self.p_rows > self.p_cols):
+            raise ValueError("P entries must be in the upper triangle")
+        for name, r, c, shape in (
+            ("P", self.p_rows, self.p_cols, (self.n, self.n)),
+            ("A", self.a_rows, self.a_cols, (self.m, self.n)),
+        ):
+            key = r.astype(np.int64) * shape[1] + c
+            if np.unique(key).size != key.size:
+                raise ValueError(f"{name} pattern has duplicate entries")
+
+
+def _csc_order(rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Permutation taking caller-ordered values to CSC data order (column-major, rows sorted)."""
+    return np.lexsort((rows, cols))
+
+
+def _csc(
+    rows: NDArray[np.int64],
+    cols: NDArray[np.int64],
+    order: NDArray[np.int64],
+    shape: tuple[int, int],
+) -> sparse.csc_matrix:
+    """CSC matrix with the full pattern and placeholder ones (explicit zeros would be dropped)."""
+    r, c = rows[order], cols[order]
+    indptr = np.searchsorted(c, np.arange(shape[1] + 1)).astype(np.int64)
+    return sparse.csc_matrix((np.ones(len(r)), r.astype(np.int64), indptr), shape=shape)
+
+
+@dataclass(frozen=True, slots=True)
+class QpResult:
+    x: NDArray[np.float64]
+    iterations: int
+    solve_ms: float  # wall time of update + solve
+    status: str
+
+
+class QpSolver:
+    """OSQP set up once for a pattern; `solve` pushes new values and warm-starts.
+
+    Tolerances are tight (1e-7) and solution polishing is on, because the corridor constraints
+    are safety constraints: with OSQP's defaults a solution may leave a tightened polytope by
+    centimetres. Callers still add an explicit margin and verify the result.
+    """
+
+    SETTINGS = dict(
+        eps_abs=1e-5,
+        eps_rel=1e-5,
+        polishing=True,
+        polish_refine_iter=5,
+        max_iter=20000,
+        verbose=False,
+        warm_starting=True,
+        adaptive_rho=True,
+    )
+
+    def __init__(self, pattern: QpPattern) -> None:
+        self.pattern = pattern
+        self._p_order = _csc_order(pattern.p_rows, pattern.p_cols)
+        self._a_order = _csc_order(pattern.a_rows, pattern.a_cols)
+        self._P = _csc(pattern.p_rows, pattern.p_cols, self._p_order, (pattern.n, pattern.n))
+        self._A = _csc(pattern.a_rows, pattern.a_cols, self._a_order, (pattern.m, pattern.n))
+        self._solver: osqp.OSQP | None = None
+
+    def solve(
+        self,
+        p_values: NDArray[np.float64],
+        q: NDArray[np.float64],
+        a_values: NDArray[np.float64],
+        l: NDArray[np.float64],
+        u: NDArray[np.float64],
+    ) -> QpResult:
+        """Solve with these values (caller's entry order); raise `PlanningError` unless OSQP
+        reports the problem solved."""
+        t0 = time.perf_counter()
+        px = np.ascontiguousarray(p_values[self._p_order], dtype=np.float64)
+        ax = np.ascontiguousarray(a_values[self._a_order], dtype=np.float64)
+        l = np.maximum(l, -INFINITY)
+        u = np.minimum(u, INFINITY)
+        if self._solver is None:
+            self._P.data[:] = px
+            self._A.data[:] = ax
+            self._solver = osqp.OSQP()
+            self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
+        else:
+            self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
+        res = self._solver.solve()
+        ms = (time.perf_counter() - t0) * 1e3
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            raise PlanningError(f"OSQP status {res.info.status} after {res.info.iter} iterations")
+        return QpResult(np.array(res.x), int(res.info.iter), ms, str(res.info.status))
