@@ -194,6 +194,7 @@ class NetworkConfig:
     loss: float = opt(0.0, in_range(0.0, 1.0))  # Bernoulli loss probability
     burst_loss: tuple[float, ...] | None = None  # Gilbert-Elliott [p_gb, p_bg, loss_good, loss_bad]
     duplicate: float = opt(0.0, in_range(0.0, 1.0))
+    reorder: bool = True  # independent per-message delays may reorder; False: FIFO links
     mode: Literal["emulated", "direct"] = "emulated"
     router_endpoint: str = "tcp/127.0.0.1:7447"
     publish_rate_hz: float = opt(20.0, positive)
@@ -210,8 +211,10 @@ class SitlConfig:
     home_lat_deg: float = opt(47.397742, in_range(-90, 90))
     home_lon_deg: float = opt(8.545594, in_range(-180, 180))
     home_alt_m: float = opt(488.0, in_range(-500, 9000))
-    # Vehicle i listens on mavlink_bind_base_port + i (PX4 SITL: 18570 + i); 0 = any free port.
-    mavlink_bind_base_port: int = opt(18570, in_range(0, 65535))
+    # PX4 SITL ports: vehicle i streams to mavlink_base_port + i from local port
+    # mavlink_bind_base_port + i, and to gcs_port from gcs_bind_base_port + i; 0 = any free port.
+    mavlink_bind_base_port: int = opt(14580, in_range(0, 65535))
+    gcs_bind_base_port: int = opt(18570, in_range(0, 65535))
     # Airframe (defaults: PX4's x500 Gazebo model), sitl/dynamics.py.
     mass_kg: float = opt(2.0, positive)
     inertia_kg_m2: tuple[float, ...] = opt([0.02166667, 0.02166667, 0.04], length(3))

@@ -189,13 +189,53 @@ def segment_polytope(
 
 
 def build_corridor(
-    waypoints: NDArray[np.float64], field: ObstacleField, inflation: float
+    waypoints: NDArray[np.float64],
+    field: ObstacleField,
+    inflation: float,
+    extension: float = 0.0,
+    clearance: float = 0.0,
 ) -> Corridor:
     """One polytope per leg of the waypoint polyline (L legs -> L cells). Consecutive cells share
-    the waypoint between them, so they overlap."""
+    the waypoint between them, so they overlap.
+
+    Each leg is first stretched by up to `extension` at both ends along its own direction, as far
+    as the stretched part keeps `clearance` (halving until it does). Without it the box faces
+    across the track sit only `inflation` beyond the leg's ends; tightened by zeta d they cut
+    the along-track room a segment needs and bound d_k for no obstacle's sake — and the first
+    cell would end right at the leader, leaving no room for followers trailing behind it.
+    """
     w = np.asarray(waypoints, float)
-    cells = tuple(segment_polytope(w[i], w[i + 1], field, inflation) for i in range(len(w) - 1))
-    return Corridor(cells)
+    cells = []
+    for i in range(len(w) - 1):
+        a, b = w[i], w[i + 1]
+        if extension > 0:
+            a, b = _stretched(a, b, field, extension, clearance)
+        cells.append(segment_polytope(a, b, field, inflation))
+    return Corridor(tuple(cells))
+
+
+def _stretched(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    field: ObstacleField,
+    ext: float,
+    clearance: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """[a, b] lengthened by up to `ext` at each end while the added pieces keep `clearance`."""
+    length = float(np.linalg.norm(b - a))
+    if length < 1e-9:
+        return a, b
+    u = (b - a) / length
+    ends = []
+    for p, sign in ((a, -1.0), (b, 1.0)):
+        e = ext
+        while e > 0.02:
+            q = p + sign * e * u
+            if field.segment_clearance(p, q)[0] >= clearance:
+                break
+            e *= 0.5
+        ends.append(p + sign * e * u if e > 0.02 else p)
+    return ends[0], ends[1]
 
 
 def polytopes_intersect(p: Polytope, q: Polytope) -> bool:

@@ -266,9 +266,11 @@ class ObstacleField:
         return out
 
     def segment_clearance(
-        self, a: NDArray[np.float64], b: NDArray[np.float64]
+        self, a: NDArray[np.float64], b: NDArray[np.float64], cap: float = np.inf
     ) -> NDArray[np.float64]:
-        """Minimum clearance along each segment a[k] -> b[k], (K,)."""
+        """Minimum clearance along each segment a[k] -> b[k], (K,): exact below `cap`; values
+        at or above `cap` are only guaranteed to be at least `cap` (saves work far from
+        obstacles when the caller only compares against thresholds up to `cap`)."""
         a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
         out = np.full(len(a), np.inf)
         for centers, radii, k in (
@@ -278,17 +280,49 @@ class ObstacleField:
             if len(radii):
                 out = np.minimum(out, _segment_ball_clearance(a[:, :k], b[:, :k], centers, radii))
         if self.others:
-            length = np.linalg.norm(b - a, axis=1)
-            n = max(2, int(np.ceil(length.max(initial=0.0) / self.sample_m)) + 1)
-            s = np.linspace(0.0, 1.0, n)
-            pts = (a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]).reshape(-1, a.shape[1])
-            # Clearance is 1-Lipschitz along the segment: half a sample spacing below the sampled
-            # minimum is a guaranteed lower bound, so sampling never overstates clearance.
-            slack = 0.5 * length / (n - 1)
+            half = 0.5 * np.linalg.norm(b - a, axis=1)
+            mid = 0.5 * (a + b)
             for ob in self.others:
-                sampled = ob.signed_distance(pts).reshape(len(a), n).min(axis=1)
-                out = np.minimum(out, sampled - slack)
+                # 1-Lipschitz: clearance >= sdf(mid) - half length; refine only where that bound
+                # could fall below `cap` (callers only compare against thresholds up to cap)
+                bound = ob.signed_distance(mid) - half
+                rows = np.nonzero(bound < cap)[0]
+                exact = bound.copy()
+                if rows.size:
+                    exact[rows] = _segment_convex_min(ob, a[rows], b[rows])
+                out = np.minimum(out, exact)
         return out
+
+
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+def _segment_convex_min(
+    ob: Obstacle, a: NDArray[np.float64], b: NDArray[np.float64], iterations: int = 40
+) -> NDArray[np.float64]:
+    """Exact (to ~1e-8 of the segment) minimum of the signed distance along each segment.
+
+    The signed distance of a convex set is convex, so along a line it is a convex function of
+    the parameter s in [0, 1]: golden-section search, vectorised over all segments, converges to
+    its minimum — no sampling, hence no thin gap or corner can slip between samples.
+    """
+    d = b - a
+    lo, hi = np.zeros(len(a)), np.ones(len(a))
+    x1 = hi - _GOLDEN * (hi - lo)
+    x2 = lo + _GOLDEN * (hi - lo)
+    f1 = ob.signed_distance(a + x1[:, None] * d)
+    f2 = ob.signed_distance(a + x2[:, None] * d)
+    for _ in range(iterations):
+        left = f1 < f2  # the minimum lies in [lo, x2]: x1 becomes the new x2
+        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+        x1, x2 = (
+            np.where(left, hi - _GOLDEN * (hi - lo), x2),
+            np.where(left, x1, lo + _GOLDEN * (hi - lo)),
+        )
+        f_new = ob.signed_distance(a + np.where(left, x1, x2)[:, None] * d)
+        f1, f2 = np.where(left, f_new, f2), np.where(left, f1, f_new)
+    ends = np.minimum(ob.signed_distance(a), ob.signed_distance(b))
+    return np.minimum(np.minimum(f1, f2), ends)
 
 
 def _segment_ball_clearance(

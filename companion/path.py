@@ -79,7 +79,7 @@ class Roadmap:
             src_list.append(ia[ok])
             dst_list.append(ib[ok])
         src, dst = np.concatenate(src_list), np.concatenate(dst_list)
-        seg_clear = field.segment_clearance(nodes[src], nodes[dst])
+        seg_clear = field.segment_clearance(nodes[src], nodes[dst], cap=preferred_clearance)
         keep = seg_clear >= clearance
         src, dst, seg_clear = src[keep], dst[keep], seg_clear[keep]
         length = np.linalg.norm(nodes[dst] - nodes[src], axis=1)

@@ -56,7 +56,8 @@ from companion.qp import INFINITY, QpPattern, QpSolver
 
 MAX_EXCURSION_M = 1e-3  # a plan whose control points leave a tightened cell by more is refused
 MIN_SEGMENT_S = 0.3
-TIME_SCALE = 0.65  # legs are timed at this fraction of the top speed (ramp up, ramp down)
+CRUISE = 0.8  # time allocation cruises at this fraction of the top speed
+PROFILE_ACCEL = 0.25  # and speeds up / slows down at this fraction of the acceleration limit
 # Infeasible QPs are retried: (fraction of the first leg kept as its own segment, duration
 # stretch). The start state fixes the first three control points, which a long first segment
 # pushes far along the current velocity — across a narrow cell when the route turns; a short
@@ -326,6 +327,42 @@ def _world_bounds(
     return arr.min(axis=0) - margin, arr.max(axis=0) + margin
 
 
+def allocate_durations(
+    lengths: NDArray[np.float64], v0: float, v_cruise: float, accel: float, minimum: float
+) -> NDArray[np.float64]:
+    """Segment durations from a trapezoidal speed profile over the whole horizon: from the
+    current speed v0 to v_cruise at `accel`, cruise, then down to rest at the local goal.
+
+    Each segment then gets the time the profile spends on its leg, so segment m of the curve
+    stays near leg m — the cell built around it. (Length / speed per leg would make the middle
+    segments carry the peak speed past the ends of their cells.)
+    """
+    total = float(lengths.sum())
+    v0 = min(max(v0, 0.0), v_cruise)
+    # distance to accelerate and to stop; a triangle when the horizon is too short to cruise
+    d_up = (v_cruise**2 - v0**2) / (2 * accel)
+    d_down = v_cruise**2 / (2 * accel)
+    v_peak = v_cruise
+    if d_up + d_down > total:
+        v_peak = float(np.sqrt(max(accel * total + 0.5 * v0**2, v0**2)))
+        d_up = max(0.0, (v_peak**2 - v0**2) / (2 * accel))
+        d_down = total - d_up
+
+    def time_at(s: float) -> float:
+        if s <= d_up:  # s = v0 t + a t^2 / 2
+            return (-v0 + np.sqrt(v0**2 + 2 * accel * s)) / accel
+        t_up = (v_peak - v0) / accel
+        if s <= total - d_down:
+            return t_up + (s - d_up) / v_peak
+        t_cruise = (total - d_down - d_up) / v_peak
+        rest = max(0.0, total - s)  # time to stop from here is sqrt(2 rest / a)
+        return t_up + t_cruise + (v_peak - np.sqrt(2 * accel * rest)) / accel
+
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    times = np.array([time_at(float(x)) for x in cum])
+    return np.maximum(np.diff(times), minimum)
+
+
 def _split_first_leg(path: NDArray[np.float64], fraction: float | None) -> NDArray[np.float64]:
     """The path with an extra vertex `fraction` of the way along its first leg."""
     if fraction is None or len(path) < 2:
@@ -451,12 +488,17 @@ class Planner:
         for attempt, (split, stretch) in enumerate(RETRIES[: pc.max_retries + 1]):
             legs, _ = cut_horizon(_split_first_leg(path, split), pc.horizon_m, pc.segments)
             t_c = time.perf_counter()
-            corridor = build_corridor(legs, self.field, pc.box_inflation_m)
+            corridor = build_corridor(
+                legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance
+            )
             corridor_ms += (time.perf_counter() - t_c) * 1e3
             qp, solver = self._solver(corridor.max_faces)
             A, b = self._padded(corridor, qp.R)
             lengths = np.linalg.norm(np.diff(legs, axis=0), axis=1)
-            durations = np.maximum(lengths / (TIME_SCALE * self.speed), MIN_SEGMENT_S) * stretch
+            durations = stretch * allocate_durations(
+                lengths, float(np.linalg.norm(start[1])), CRUISE * self.speed,
+                PROFILE_ACCEL * pc.max_acc_mps2, MIN_SEGMENT_S,
+            )  # fmt: skip
             ends = t0 + np.concatenate([[0.0], np.cumsum(durations)])
             alpha_e, beta_e = self._size_affine(size, t0, ends)
             alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)

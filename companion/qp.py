@@ -123,7 +123,7 @@ class QpSolver:
             self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
         else:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         ms = (time.perf_counter() - t0) * 1e3
         if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             raise PlanningError(f"OSQP status {res.info.status} after {res.info.iter} iterations")

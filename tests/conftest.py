@@ -1,0 +1,29 @@
+"""Fixtures shared by the whole suite."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks its dialect at import time
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "configs" / "paper.toml"
+
+
+@pytest.fixture(scope="session")
+def paper_config():
+    from companion.config import load
+
+    return load(PAPER)
+
+
+@pytest.fixture(scope="session")
+def paper_planner(paper_config):
+    """One planner for the paper scenario (its roadmap is built once per session)."""
+    from companion.planner import Planner
+
+    return Planner(paper_config)

@@ -1,0 +1,50 @@
+"""The OSQP wrapper: known solutions, value updates on a fixed pattern, failures raise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.errors import PlanningError
+from companion.qp import QpPattern, QpSolver
+
+
+def box_qp() -> QpPattern:
+    # min 1/2 |x|^2 - c.x  s.t.  x0 + x1 <= u0, x in [-10, 10]^2
+    return QpPattern(
+        n=2, m=3,
+        p_rows=np.array([0, 1]), p_cols=np.array([0, 1]),
+        a_rows=np.array([0, 0, 1, 2]), a_cols=np.array([0, 1, 0, 1]),
+    )  # fmt: skip
+
+
+def test_solution_and_warm_updates() -> None:
+    solver = QpSolver(box_qp())
+    lo, hi = np.array([-np.inf, -10, -10]), np.array([1.0, 10, 10])
+    res = solver.solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
+    np.testing.assert_allclose(res.x, [0.5, 0.5], atol=1e-6)  # projection onto x0 + x1 <= 1
+    res = solver.solve(np.ones(2), -np.array([0.2, -0.3]), np.ones(4), lo, hi)
+    np.testing.assert_allclose(res.x, [0.2, -0.3], atol=1e-4)  # inactive: ADMM tolerance
+    res = solver.solve(
+        np.array([2.0, 2.0]), -np.array([2.0, 0.0]), np.array([1.0, 0, 1, 1]), lo, hi
+    )
+    np.testing.assert_allclose(res.x, [1.0, 0.0], atol=1e-6)  # value update incl. a zero entry
+
+
+def test_infeasible_raises_planning_error() -> None:
+    solver = QpSolver(box_qp())
+    with pytest.raises(PlanningError, match="OSQP status"):
+        solver.solve(
+            np.ones(2),
+            np.zeros(2),
+            np.ones(4),
+            np.array([30.0, -10, -10]),
+            np.array([40.0, 10, 10]),
+        )
+
+
+def test_pattern_rejects_lower_triangle_and_duplicates() -> None:
+    with pytest.raises(ValueError, match="upper triangle"):
+        QpPattern(2, 1, np.array([1]), np.array([0]), np.array([0]), np.array([0]))
+    with pytest.raises(ValueError, match="duplicate"):
+        QpPattern(2, 1, np.array([0]), np.array([0]), np.array([0, 0]), np.array([1, 1]))
