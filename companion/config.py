@@ -78,6 +78,7 @@ class SwarmConfig:
     t_end_s: float = opt(70.0, positive)
     goal_tolerance_m: float = opt(0.1, positive)
     vehicle_radius_m: float = opt(0.1, non_negative)
+    min_altitude_m: float = opt(0.5, non_negative)  # 3-D planning keeps the ground this far below
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.arrays import frozen_array
-from companion.obstacles import Circle, Obstacle, ObstacleField, Sphere, min_along
+from companion.obstacles import Circle, Ground, Obstacle, ObstacleField, Sphere, min_along
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -88,6 +88,9 @@ def _closest_pair(
         s = 0.0 if dk < 1e-18 else float(np.clip((ob.center - a[:k]) @ abk / dk, 0.0, 1.0))
         p = a + s * ab
         return p, ob.closest_point(p[None, :])[0]
+    if isinstance(ob, Ground):  # the segment's lowest end touches first
+        p = a if a[2] >= b[2] else b
+        return p, ob.closest_point(p[None, :])[0]
     p = 0.5 * (a + b)
     q = ob.closest_point(p[None, :])[0]
     for _ in range(60):
@@ -137,8 +140,29 @@ def _round_pairs(
     return out
 
 
+def _ball_pair(
+    c: NDArray[np.float64], r: float, k: int, a: NDArray[np.float64], b: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Closest points between [a, b] and one ball over the first k axes."""
+    ab = b - a
+    dk = float(ab[:k] @ ab[:k])
+    s = 0.0 if dk < 1e-18 else float(np.clip((c - a[:k]) @ ab[:k] / dk, 0.0, 1.0))
+    p = a + s * ab
+    diff = p[:k] - c
+    q = p.copy()
+    q[:k] = c + diff / max(float(np.linalg.norm(diff)), 1e-12) * r
+    return p, q
+
+
+Pair = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
 def segment_polytope(
-    a: NDArray[np.float64], b: NDArray[np.float64], field: ObstacleField, inflation: float
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    field: ObstacleField,
+    inflation: float,
+    keep: tuple[NDArray[np.float64], float] | None = None,
 ) -> Polytope:
     """One corridor cell: the inflated box of [a, b] cut by a separating half-space per obstacle
     that still reaches into it, nearest obstacle first (eq. 13).
@@ -146,16 +170,28 @@ def segment_polytope(
     Each cut is the tangent plane at the obstacle's point closest to the segment, so the cell
     keeps the whole segment and the obstacle lies entirely on the other side. An obstacle that
     an earlier face already excludes adds no face.
+
+    `keep` = (point, radius): a ball the cell must hold — the formation flying now, at the start
+    of a replan. A cut that would pass closer to the point is replaced by the tangent plane for
+    a shorter piece of the segment starting at the point (down to the point itself, whose own
+    clearance then decides): the cell gives up some of the leg rather than the vehicles on it.
     """
     A0, rhs0 = _bounding_faces(a, b, inflation)
+    if keep is not None:  # the box is artificial: widen it wherever the ball would not fit
+        rhs0 = np.maximum(rhs0, A0 @ keep[0] + keep[1])
     dim = len(a)
     rows = np.zeros((len(A0) + len(field.obstacles), dim))
     rhss = np.zeros(len(rows))
     rows[: len(A0)], rhss[: len(A0)] = A0, rhs0
     count = len(A0)
-    # (distance, p, q, exclusion test) for every obstacle
+    # (distance, closest pair, exclusion test, pair for another segment) for every obstacle
     candidates: list[
-        tuple[float, NDArray[np.float64], NDArray[np.float64], Callable[[int], bool]]
+        tuple[
+            float,
+            Pair,
+            Callable[[int], bool],
+            Callable[[NDArray[np.float64], NDArray[np.float64]], Pair],
+        ]
     ] = []
     for dist, p, q, c, r, k in _round_pairs(field, a, b):
 
@@ -166,26 +202,49 @@ def segment_polytope(
                 support = np.where(np.abs(R[:, 2]) > 1e-12, -np.inf, support)
             return bool(np.any(support >= rhss[:n]))
 
-        candidates.append((dist, p, q, excluded))
-    for ob in field.others:
+        def ball(x: NDArray[np.float64], y: NDArray[np.float64], c=c, r=r, k=k) -> Pair:
+            return _ball_pair(c, r, k, x, y)
+
+        candidates.append((dist, (p, q), excluded, ball))
+    for ob in field.obstacles:
+        if isinstance(ob, Circle | Sphere):
+            continue  # done above, in closed form
         p, q = _closest_pair(ob, a, b)
 
         def excluded_other(n: int, ob: Obstacle = ob) -> bool:
             return bool(np.any(min_along(ob, rows[:n]) >= rhss[:n]))
 
-        candidates.append((float(np.linalg.norm(q - p)), p, q, excluded_other))
+        def other(x: NDArray[np.float64], y: NDArray[np.float64], ob: Obstacle = ob) -> Pair:
+            return _closest_pair(ob, x, y)
+
+        candidates.append((float(np.linalg.norm(q - p)), (p, q), excluded_other, other))
     candidates.sort(key=lambda c: c[0])
-    for _, p, q, excluded in candidates:
+    for _, (p, q), excluded, pair_for in candidates:
         if excluded(count):
             continue
-        normal = q - p
-        length = float(np.linalg.norm(normal))
-        if length < 1e-9:
-            raise ValueError(f"segment {a.tolist()} -> {b.tolist()} touches an obstacle")
-        normal /= length
-        rows[count], rhss[count] = normal, float(normal @ q)
+        normal, rhs = _tangent(p, q, a, b)
+        if keep is not None and rhs - normal @ keep[0] < keep[1]:
+            for frac in (0.5, 0.25, 0.12, 0.06, 0.0):
+                p2, q2 = pair_for(keep[0], keep[0] + frac * (b - keep[0]))
+                n2, r2 = _tangent(p2, q2, a, b)
+                if r2 - n2 @ keep[0] >= keep[1] or frac == 0.0:
+                    normal, rhs = n2, r2
+                    break
+        rows[count], rhss[count] = normal, rhs
         count += 1
     return Polytope(rows[:count], rhss[:count])
+
+
+def _tangent(
+    p: NDArray[np.float64], q: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], float]:
+    """The half-space through q facing away from p: {x : n . x <= n . q}, n = (q - p)/|q - p|."""
+    normal = q - p
+    length = float(np.linalg.norm(normal))
+    if length < 1e-9:
+        raise ValueError(f"segment {a.tolist()} -> {b.tolist()} touches an obstacle")
+    normal = normal / length
+    return normal, float(normal @ q)
 
 
 def build_corridor(
@@ -194,6 +253,7 @@ def build_corridor(
     inflation: float,
     extension: float = 0.0,
     clearance: float = 0.0,
+    keep: tuple[NDArray[np.float64], float] | None = None,
 ) -> Corridor:
     """One polytope per leg of the waypoint polyline (L legs -> L cells). Consecutive cells share
     the waypoint between them, so they overlap.
@@ -203,6 +263,7 @@ def build_corridor(
     across the track sit only `inflation` beyond the leg's ends; tightened by zeta d they cut
     the along-track room a segment needs and bound d_k for no obstacle's sake — and the first
     cell would end right at the leader, leaving no room for followers trailing behind it.
+    `keep` is passed to the first cell (see `segment_polytope`).
     """
     w = np.asarray(waypoints, float)
     cells = []
@@ -210,7 +271,7 @@ def build_corridor(
         a, b = w[i], w[i + 1]
         if extension > 0:
             a, b = _stretched(a, b, field, extension, clearance)
-        cells.append(segment_polytope(a, b, field, inflation))
+        cells.append(segment_polytope(a, b, field, inflation, keep if i == 0 else None))
     return Corridor(tuple(cells))
 
 

@@ -164,6 +164,21 @@ class Cylinder:
         return self._parts(points)[1]
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class Ground:
+    """The half-space below z_top (NED: z >= z_top is underground or too low to fly)."""
+
+    z_top: float  # m, NED (negative = above ground level)
+
+    def signed_distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self.z_top - np.asarray(points)[:, 2]
+
+    def closest_point(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = np.array(points, dtype=np.float64)
+        p[:, 2] = np.maximum(p[:, 2], self.z_top)
+        return p
+
+
 def obstacles_from_config(cfg: ScenarioConfig) -> tuple[Obstacle, ...]:
     """Build the shapes of `cfg.obstacles` (validated by `companion.config`)."""
     shapes: list[Obstacle] = []
@@ -211,6 +226,9 @@ def min_along(ob: Obstacle, directions: NDArray[np.float64]) -> NDArray[np.float
         out = a @ ob.center - ob.radius * np.linalg.norm(a, axis=1)
     elif isinstance(ob, Box):
         out = np.sum(np.minimum(a * ob.lo, a * ob.hi), axis=1)
+    elif isinstance(ob, Ground):  # bounded below only along +z
+        flat = np.linalg.norm(a[:, :2], axis=1) < 1e-12
+        out = np.where(flat & (a[:, 2] >= 0), a[:, 2] * ob.z_top, -np.inf)
     elif isinstance(ob, Cylinder):
         axial = np.minimum(a[:, 2] * ob.z_top, a[:, 2] * ob.z_bottom)
         out = a[:, :2] @ ob.center - ob.radius * np.linalg.norm(a[:, :2], axis=1) + axial
@@ -220,12 +238,66 @@ def min_along(ob: Obstacle, directions: NDArray[np.float64]) -> NDArray[np.float
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class _StackedBoxes:
+    """Axis-aligned boxes over the first k axes, as arrays: batched signed distances."""
+
+    center: NDArray[np.float64]  # (B, k)
+    half: NDArray[np.float64]  # (B, k)
+
+    @classmethod
+    def of(cls, boxes: list[Box]) -> _StackedBoxes:
+        k = boxes[0].lo.shape[0] if boxes else 2
+        lo = np.array([b.lo for b in boxes]).reshape(-1, k)
+        hi = np.array([b.hi for b in boxes]).reshape(-1, k)
+        return cls(0.5 * (lo + hi), 0.5 * (hi - lo))
+
+    def __len__(self) -> int:
+        return len(self.center)
+
+    def sdf(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(..., dim) -> (..., B): the exact box signed distance."""
+        k = self.center.shape[1]
+        d = np.abs(points[..., None, :k] - self.center) - self.half
+        outside = np.sqrt((np.maximum(d, 0.0) ** 2).sum(-1))
+        return outside + np.minimum(d.max(-1), 0.0)
+
+    def segment_min(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Minimum over each segment of the distance to every box, (K,): golden section on the
+        convex distance along the segment, all segments and boxes at once."""
+        d = (b - a)[:, None, :]
+        a3 = a[:, None, :]
+        shape = (len(a), len(self))
+        lo, hi = np.zeros(shape), np.ones(shape)
+        x1, x2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+        f1 = self._sdf_pairs(a3 + x1[..., None] * d)
+        f2 = self._sdf_pairs(a3 + x2[..., None] * d)
+        for _ in range(_GOLDEN_STEPS):
+            left = f1 < f2
+            lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+            x1, x2 = (
+                np.where(left, hi - _GOLDEN * (hi - lo), x2),
+                np.where(left, x1, lo + _GOLDEN * (hi - lo)),
+            )
+            f_new = self._sdf_pairs(a3 + np.where(left, x1, x2)[..., None] * d)
+            f1, f2 = np.where(left, f_new, f2), np.where(left, f1, f_new)
+        ends = np.minimum(self.sdf(a), self.sdf(b))
+        return np.minimum(np.minimum(f1, f2), ends).min(axis=1)
+
+    def _sdf_pairs(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """points (K, B, dim), one per (segment, box) -> (K, B)."""
+        k = self.center.shape[1]
+        d = np.abs(points[..., :k] - self.center) - self.half
+        outside = np.sqrt((np.maximum(d, 0.0) ** 2).sum(-1))
+        return outside + np.minimum(d.max(-1), 0.0)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class ObstacleField:
     """All obstacles of a scenario, with fast batched clearance queries.
 
-    Round shapes (circles, spheres) are stacked into arrays and answered in closed form — for
-    points and for whole segments, without sampling; other shapes fall back to their own
-    `signed_distance` (segments then sampled every `sample_m`).
+    Circles and spheres are stacked into arrays and answered in closed form, for points and for
+    whole segments; boxes are stacked too (exact segment minimum by golden section); other
+    shapes (finite cylinders) use their own `signed_distance`, segments by golden section.
     """
 
     obstacles: tuple[Obstacle, ...]
@@ -233,22 +305,30 @@ class ObstacleField:
     circle_r: NDArray[np.float64]  # (C,)
     sphere_c: NDArray[np.float64]  # (S, 3)
     sphere_r: NDArray[np.float64]  # (S,)
+    boxes: tuple[_StackedBoxes, ...]  # planar (2-axis) and 3-axis boxes
+    ground: NDArray[np.float64]  # (G,) z_top of Ground half-spaces
     others: tuple[Obstacle, ...]
-    sample_m: float = 0.05
 
     @classmethod
-    def of(cls, obstacles: tuple[Obstacle, ...], sample_m: float = 0.05) -> ObstacleField:
+    def of(cls, obstacles: tuple[Obstacle, ...]) -> ObstacleField:
         circles = [o for o in obstacles if isinstance(o, Circle)]
         spheres = [o for o in obstacles if isinstance(o, Sphere)]
-        others = tuple(o for o in obstacles if not isinstance(o, Circle | Sphere))
+        boxes = [o for o in obstacles if isinstance(o, Box)]
+        stacks = tuple(
+            _StackedBoxes.of(group)
+            for k in (2, 3)
+            if (group := [b for b in boxes if b.lo.shape[0] == k])
+        )
+        others = tuple(o for o in obstacles if not isinstance(o, Circle | Sphere | Box | Ground))
         return cls(
             obstacles,
             np.array([o.center for o in circles]).reshape(-1, 2),
             np.array([o.radius for o in circles]),
             np.array([o.center for o in spheres]).reshape(-1, 3),
             np.array([o.radius for o in spheres]),
+            stacks,
+            np.array([o.z_top for o in obstacles if isinstance(o, Ground)]),
             others,
-            sample_m,
         )
 
     def clearance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -261,6 +341,10 @@ class ObstacleField:
         if len(self.sphere_r):
             d = np.sqrt(((p[:, None, :3] - self.sphere_c[None]) ** 2).sum(-1)) - self.sphere_r
             out = np.minimum(out, d.min(axis=1))
+        for stack in self.boxes:
+            out = np.minimum(out, stack.sdf(p).min(axis=1))
+        if len(self.ground):
+            out = np.minimum(out, self.ground.min() - p[:, 2])
         for ob in self.others:
             out = np.minimum(out, ob.signed_distance(p))
         return out
@@ -279,26 +363,33 @@ class ObstacleField:
         ):
             if len(radii):
                 out = np.minimum(out, _segment_ball_clearance(a[:, :k], b[:, :k], centers, radii))
-        if self.others:
-            half = 0.5 * np.linalg.norm(b - a, axis=1)
-            mid = 0.5 * (a + b)
-            for ob in self.others:
-                # 1-Lipschitz: clearance >= sdf(mid) - half length; refine only where that bound
-                # could fall below `cap` (callers only compare against thresholds up to cap)
-                bound = ob.signed_distance(mid) - half
-                rows = np.nonzero(bound < cap)[0]
-                exact = bound.copy()
-                if rows.size:
-                    exact[rows] = _segment_convex_min(ob, a[rows], b[rows])
-                out = np.minimum(out, exact)
+        # 1-Lipschitz: clearance >= sdf(mid) - half length; only segments where that bound
+        # falls below `cap` need the exact minimum (callers compare against thresholds <= cap)
+        if len(self.ground):  # linear along the segment: the lower end decides
+            out = np.minimum(out, self.ground.min() - np.maximum(a[:, 2], b[:, 2]))
+        half = 0.5 * np.linalg.norm(b - a, axis=1)
+        mid = 0.5 * (a + b)
+        for stack in self.boxes:
+            bound = stack.sdf(mid).min(axis=1) - half
+            rows = np.nonzero(bound < cap)[0]
+            if rows.size:
+                bound[rows] = stack.segment_min(a[rows], b[rows])
+            out = np.minimum(out, bound)
+        for ob in self.others:
+            bound = ob.signed_distance(mid) - half
+            rows = np.nonzero(bound < cap)[0]
+            if rows.size:
+                bound[rows] = _segment_convex_min(ob, a[rows], b[rows])
+            out = np.minimum(out, bound)
         return out
 
 
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+_GOLDEN_STEPS = 32  # bracket shrinks to 0.618^32 ~ 2e-7 of the segment
 
 
 def _segment_convex_min(
-    ob: Obstacle, a: NDArray[np.float64], b: NDArray[np.float64], iterations: int = 40
+    ob: Obstacle, a: NDArray[np.float64], b: NDArray[np.float64], iterations: int = _GOLDEN_STEPS
 ) -> NDArray[np.float64]:
     """Exact (to ~1e-8 of the segment) minimum of the signed distance along each segment.
 

@@ -41,7 +41,7 @@ from companion.formation import (
     continue_transition,
     transition_duration,
 )
-from companion.obstacles import ObstacleField, obstacles_from_config
+from companion.obstacles import Ground, ObstacleField, obstacles_from_config
 from companion.params import Layout, PlanParams
 from companion.path import (
     CostToGo,
@@ -378,7 +378,7 @@ class Planner:
         pc, f = cfg.planner, cfg.formation
         self.dim = cfg.swarm.dim
         self.layout = Layout(pc.segments, pc.degree, self.dim, f.size_model)
-        self.field = ObstacleField.of(obstacles_from_config(cfg))
+        self.field = ObstacleField.of(obstacles_from_config(cfg) + self._ground(cfg))
         self.goal = np.asarray(cfg.swarm.goal, dtype=np.float64)
         # Legs keep room for the smallest formation; wide passages (nominal size) are preferred.
         r = cfg.swarm.vehicle_radius_m
@@ -389,6 +389,11 @@ class Planner:
         self._last_route: NDArray[np.float64] | None = None
         if f.size_model == "polynomial":
             self._poly_duration = transition_duration(f.d_min_m, f.d_nom_m, f.size_rate_mps)
+
+    @staticmethod
+    def _ground(cfg: ScenarioConfig) -> tuple[Ground, ...]:
+        """In 3-D the ground is an obstacle to the planner: flight stays above min_altitude."""
+        return () if cfg.swarm.dim == 2 else (Ground(-cfg.swarm.min_altitude_m),)
 
     @cached_property
     def roadmap(self) -> Roadmap:
@@ -488,10 +493,19 @@ class Planner:
         for attempt, (split, stretch) in enumerate(RETRIES[: pc.max_retries + 1]):
             legs, _ = cut_horizon(_split_first_leg(path, split), pc.horizon_m, pc.segments)
             t_c = time.perf_counter()
+            # the formation flying now (size d_r(t0)) must fit the first cell: eq. (8) from t_k on
+            d_now = float(size.eval(t0))
             corridor = build_corridor(
-                legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance
-            )
+                legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance,
+                keep=(start[0], d_now + pc.margin_m),
+            )  # fmt: skip
             corridor_ms += (time.perf_counter() - t_c) * 1e3
+            if corridor.polytopes[0].excursion(start[0])[0] + d_now + pc.margin_m > 1e-9:
+                # an obstacle closer than the formation flying now: no QP can fix that
+                last_error = PlanningError(
+                    f"the formation (size {d_now:.3f} m) does not fit the first corridor cell"
+                )
+                continue
             qp, solver = self._solver(corridor.max_faces)
             A, b = self._padded(corridor, qp.R)
             lengths = np.linalg.norm(np.diff(legs, axis=0), axis=1)
@@ -503,35 +517,34 @@ class Planner:
             alpha_e, beta_e = self._size_affine(size, t0, ends)
             alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)
             beta = np.stack([np.full(pc.segments, pc.zeta), beta_e[:-1], beta_e[1:]], axis=1)
-            # The first segment starts at the current state, which the previous plan certified:
-            # its start sample repeats the zeta d_k row instead of a constant it cannot change.
-            alpha[0, 1], beta[0, 1] = 0.0, pc.zeta
             alpha = alpha + pc.margin_m
+            # The QP works relative to the start point: small coordinates keep OSQP's relative
+            # tolerances meaningful wherever the swarm is.
+            origin = start[0]
+            rel_start = start.copy()
+            rel_start[0] = 0.0
+            real = b < INFINITY / 2
+            rel_b = np.where(real, b - np.einsum("mrd,d->mr", A, origin), b)
             try:
                 values = qp.values(
-                    durations,
-                    start,
-                    legs[-1],
-                    A,
-                    b,
-                    alpha,
-                    beta,
-                    limits,
-                    (f.d_min_m, f.d_nom_m),
-                    f.d_nom_m,
-                    pc.jerk_weight,
-                    pc.size_weight,
+                    durations, rel_start, legs[-1] - origin, A, rel_b, alpha, beta, limits,
+                    (f.d_min_m, f.d_nom_m), f.d_nom_m, pc.jerk_weight, pc.size_weight,
                     pc.jerk_cost == "exact",
-                )
+                )  # fmt: skip
                 res = solver.solve(*values)
+                qp_ms += res.solve_ms
+                iterations += res.iterations
+                P, d_k, excursion = self._read(res.x, qp, origin, A, b, alpha - pc.margin_m, beta)
+                if excursion > MAX_EXCURSION_M:
+                    res = solver.refine()
+                    qp_ms += res.solve_ms
+                    iterations += res.iterations
+                    P, d_k, excursion = self._read(
+                        res.x, qp, origin, A, b, alpha - pc.margin_m, beta
+                    )
             except PlanningError as exc:
                 last_error = exc
                 continue
-            qp_ms += res.solve_ms
-            iterations += res.iterations
-            P = res.x[: qp.n_p].reshape(self.layout.control_points_shape)
-            d_k = float(np.clip(res.x[qp.d_index], f.d_min_m, f.d_nom_m))
-            excursion = self._excursion(P, A, b, alpha - pc.margin_m, beta, d_k)
             if excursion > MAX_EXCURSION_M:
                 last_error = PlanningError(
                     f"solution leaves its tightened cell by {excursion * 1e3:.2f} mm"
@@ -562,6 +575,22 @@ class Planner:
             f"replan {replan} at t={t0:.2f}s infeasible after {pc.max_retries} retries "
             f"(shorter first segment, longer durations): {last_error}"
         )
+
+    def _read(
+        self,
+        x: NDArray[np.float64],
+        qp: TrajectoryQp,
+        origin: NDArray[np.float64],
+        A: NDArray[np.float64],
+        b: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], float, float]:
+        """Control points (absolute), d_k and the worst excursion of a QP solution."""
+        f = self.cfg.formation
+        P = x[: qp.n_p].reshape(self.layout.control_points_shape) + origin
+        d_k = float(np.clip(x[qp.d_index], f.d_min_m, f.d_nom_m))
+        return P, d_k, self._excursion(P, A, b, alpha, beta, d_k)
 
     @staticmethod
     def _padded(corridor: Corridor, faces: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

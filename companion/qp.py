@@ -77,14 +77,15 @@ class QpResult:
 class QpSolver:
     """OSQP set up once for a pattern; `solve` pushes new values and warm-starts.
 
-    Tolerances are tight (1e-7) and solution polishing is on, because the corridor constraints
-    are safety constraints: with OSQP's defaults a solution may leave a tightened polytope by
-    centimetres. Callers still add an explicit margin and verify the result.
+    The corridor constraints are safety constraints: with OSQP's defaults (1e-3) a solution may
+    leave a tightened polytope by centimetres. Tolerances here are 2e-4 with polishing, callers
+    add an explicit margin of a few millimetres and verify every result; when a result misses,
+    `refine` continues from it with 100x tighter tolerances instead of starting over.
     """
 
     SETTINGS = dict(
-        eps_abs=1e-5,
-        eps_rel=1e-5,
+        eps_abs=2e-4,
+        eps_rel=2e-4,
         polishing=True,
         polish_refine_iter=5,
         max_iter=20000,
@@ -123,6 +124,22 @@ class QpSolver:
             self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
         else:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
+        return self._run(t0)
+
+    def refine(self) -> QpResult:
+        """Re-solve the last problem, warm-started, with 100x tighter tolerances."""
+        if self._solver is None:
+            raise PlanningError("refine() before any solve()")
+        t0 = time.perf_counter()
+        eps = {k: self.SETTINGS[k] / 100 for k in ("eps_abs", "eps_rel")}
+        self._solver.update_settings(**eps)
+        try:
+            return self._run(t0)
+        finally:
+            self._solver.update_settings(**{k: self.SETTINGS[k] for k in eps})
+
+    def _run(self, t0: float) -> QpResult:
+        assert self._solver is not None
         res = self._solver.solve(raise_error=False)
         ms = (time.perf_counter() - t0) * 1e3
         if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:

@@ -33,13 +33,19 @@ def check_plan(planner: Planner, plan: Plan, start: np.ndarray) -> None:
             np.testing.assert_allclose(
                 seg_a.eval(seg_a.duration, r), seg_b.eval(0.0, r), atol=1e-5 * scale
             )
-    # every follower's p_r(t) + c_i d_k inside the untightened cell and outside every obstacle
+    # every follower's p_r(t) + c_i d inside the untightened cell and outside every obstacle, for
+    # d = d_k (the certificate) and for the size actually flown, d_r(t) (eq. 8 from t_k)
     c = formation_directions(cfg.formation.angles_deg, cfg.swarm.dim, cfg.formation.azimuth_deg)
+    t_start = t0
     for m, seg in enumerate(traj.segments):
-        pts = seg.eval(np.linspace(0.0, seg.duration, 60))  # (60, dim)
-        followers = (pts[:, None, :] + plan.d_k * c[None]).reshape(-1, cfg.swarm.dim)
-        assert plan.corridor.polytopes[m].excursion(followers).max() <= MAX_EXCURSION_M
-        assert planner.field.clearance(followers).min() > 0.0
+        s = np.linspace(0.0, seg.duration, 60)
+        pts = seg.eval(s)  # (60, dim)
+        d_r = np.asarray(plan.params.size.eval(t_start + s))
+        for d in (np.full(len(s), plan.d_k), d_r):
+            followers = (pts[:, None, :] + d[:, None, None] * c[None]).reshape(-1, cfg.swarm.dim)
+            assert plan.corridor.polytopes[m].excursion(followers).max() <= MAX_EXCURSION_M
+            assert planner.field.clearance(followers).min() > 0.0
+        t_start += seg.duration
     assert cfg.formation.d_min_m - 1e-9 <= plan.d_k <= cfg.formation.d_nom_m + 1e-9
 
 
