@@ -169,6 +169,7 @@ class EstimatorConfig:
     # point mode: delayed values enter kappa moved to the present with their carried derivatives
     # (companion.reference.propagate_point); false = the literal eq. (18)
     predict: bool = True
+    plan_aware: bool = True  # params mode: adopt newer plans, mix estimates of one plan only
 
 
 @dataclass(frozen=True)

@@ -422,6 +422,12 @@ class Planner:
         self._last_route = guidance_path(self.roadmap, self.cost_to_go, p)
         return self._last_route
 
+    def _follower_lag(self, velocity: NDArray[np.float64]) -> float:
+        fc = self.cfg.followers
+        if fc.control != "velocity":
+            return 0.0
+        return min(float(np.linalg.norm(velocity)), fc.max_speed_mps) / fc.gain
+
     def initial_size(self, t0: float) -> SizeTransition:
         """The size before the first plan: nominal, at rest."""
         d = self.cfg.formation.d_nom_m
@@ -493,8 +499,9 @@ class Planner:
         for attempt, (split, stretch) in enumerate(RETRIES[: pc.max_retries + 1]):
             legs, _ = cut_horizon(_split_first_leg(path, split), pc.horizon_m, pc.segments)
             t_c = time.perf_counter()
-            # the formation flying now (size d_r(t0)) must fit the first cell: eq. (8) from t_k on
-            d_now = float(size.eval(t0))
+            # The formation flying now must fit the first cell (eq. 8 from t_k on): size d_r(t0),
+            # plus the lag of followers on the Section 5 P-law, v / k_track, behind their slots.
+            d_now = float(size.eval(t0)) + self._follower_lag(start[1])
             corridor = build_corridor(
                 legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance,
                 keep=(start[0], d_now + pc.margin_m),
@@ -503,7 +510,7 @@ class Planner:
             if corridor.polytopes[0].excursion(start[0])[0] + d_now + pc.margin_m > 1e-9:
                 # an obstacle closer than the formation flying now: no QP can fix that
                 last_error = PlanningError(
-                    f"the formation (size {d_now:.3f} m) does not fit the first corridor cell"
+                    f"the formation (footprint {d_now:.3f} m) does not fit the first corridor cell"
                 )
                 continue
             qp, solver = self._solver(corridor.max_faces)
