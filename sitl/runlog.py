@@ -361,16 +361,19 @@ class RunRecorder:
     def __len__(self) -> int:
         return self._k
 
-    def _put(self, key: str, k: int, x: ArrayLike) -> None:
+    def _put(self, key: str, k: int, x: ArrayLike, z: float | None = None) -> None:
+        """Store a 3-D value; planar ones get z = `z` (default: the flight level -altitude_m,
+        right for positions — velocities pass z = 0)."""
         buf = self._buf[key]
         a = np.asarray(x)
         if a.shape[-1] == 3:
             buf[k] = a
         elif a.shape[-1] == 2 and self.dim == 2:
-            if math.isnan(self._z):
+            z = self._z if z is None else z
+            if math.isnan(z):
                 raise ValueError(f"{key}: 2-D values need the recorder's altitude_m")
             buf[k, ..., :2] = a
-            buf[k, ..., 2] = self._z
+            buf[k, ..., 2] = z
         else:
             raise ValueError(f"{key}: expected 3 (or dim = 2) columns, got shape {a.shape}")
 
@@ -398,7 +401,7 @@ class RunRecorder:
         b = self._buf
         b["t"][k] = t
         self._put("positions", k, positions)
-        self._put("velocities", k, velocities)
+        self._put("velocities", k, velocities, z=0.0)
         self._put("p_r", k, p_r)
         b["d_r"][k] = d_r
         self._put("p_hat", k, p_hat)

@@ -166,6 +166,7 @@ def test_recorder_lifts_planar_values_and_computes_ideal_references() -> None:
     assert log.n_samples == 11 and log.n_followers == 2
     np.testing.assert_allclose(log.positions[:, :, 2], -ALTITUDE)
     np.testing.assert_allclose(log.p_r[:, 2], -ALTITUDE)
+    np.testing.assert_allclose(log.velocities[:, :, 2], 0.0)  # planar flight: no climb rate
     # p_r,i = p_r + c_i d_r with c = (0, +-1), d_r = 1 (eq. 40)
     np.testing.assert_allclose(log.ref_followers[:, 0, :2], log.p_r[:, :2] + [0.0, 1.0])
     np.testing.assert_allclose(log.ref_followers[:, 1, :2], log.p_r[:, :2] + [0.0, -1.0])
