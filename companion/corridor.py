@@ -171,14 +171,14 @@ def segment_polytope(
     keeps the whole segment and the obstacle lies entirely on the other side. An obstacle that
     an earlier face already excludes adds no face.
 
-    `keep` = (point, radius): a ball the cell must hold — the formation flying now, at the start
-    of a replan. A cut that would pass closer to the point is replaced by the tangent plane for
-    a shorter piece of the segment starting at the point (down to the point itself, whose own
-    clearance then decides): the cell gives up some of the leg rather than the vehicles on it.
+    `keep` = (points (K, dim), radius): balls the cell must hold — the formation flying now, at
+    the start of a replan (points[0] is where the leg starts). A cut that would pass closer to
+    them is replaced by the tangent plane for a shorter piece of the segment from points[0] (down
+    to that point itself): the cell gives up some of the leg rather than the vehicles on it.
     """
     A0, rhs0 = _bounding_faces(a, b, inflation)
-    if keep is not None:  # the box is artificial: widen it wherever the ball would not fit
-        rhs0 = np.maximum(rhs0, A0 @ keep[0] + keep[1])
+    if keep is not None:  # the box is artificial: widen it wherever a ball would not fit
+        rhs0 = np.maximum(rhs0, (np.atleast_2d(keep[0]) @ A0.T).max(axis=0) + keep[1])
     dim = len(a)
     rows = np.zeros((len(A0) + len(field.obstacles), dim))
     rhss = np.zeros(len(rows))
@@ -223,13 +223,15 @@ def segment_polytope(
         if excluded(count):
             continue
         normal, rhs = _tangent(p, q, a, b)
-        if keep is not None and rhs - normal @ keep[0] < keep[1]:
-            for frac in (0.5, 0.25, 0.12, 0.06, 0.0):
-                p2, q2 = pair_for(keep[0], keep[0] + frac * (b - keep[0]))
-                n2, r2 = _tangent(p2, q2, a, b)
-                if r2 - n2 @ keep[0] >= keep[1] or frac == 0.0:
-                    normal, rhs = n2, r2
-                    break
+        if keep is not None:
+            pts = np.atleast_2d(keep[0])
+            if np.min(rhs - pts @ normal) < keep[1]:
+                for frac in (0.5, 0.25, 0.12, 0.06, 0.0):
+                    p2, q2 = pair_for(pts[0], pts[0] + frac * (b - pts[0]))
+                    n2, r2 = _tangent(p2, q2, a, b)
+                    if np.min(r2 - pts @ n2) >= keep[1] or frac == 0.0:
+                        normal, rhs = n2, r2
+                        break
         rows[count], rhss[count] = normal, rhs
         count += 1
     return Polytope(rows[:count], rhss[:count])

@@ -144,6 +144,7 @@ class TrajectoryQp:
                     )
                     row += 1
         self.n_joint = row - self.joint_start
+        self.n_eq = row  # boundary and joint rows come first: the equality constraints
         # corridor rows (m, r, j): dim entries of P[m, j] then delta_m
         n_corr = M * R * (n + 1)
         corr_rows = row + np.arange(n_corr).reshape(M, R, n + 1)
@@ -200,6 +201,25 @@ class TrajectoryQp:
             a_cols=np.concatenate(cols).astype(np.int64),
         )
         self._unit_d = {r: derivative_matrix(n, r, 1.0) for r in range(4)}
+
+    def exact_equalities(
+        self, x: NDArray[np.float64], a_values: NDArray[np.float64], target: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """x moved (least-norm) onto the equality rows E x = target exactly.
+
+        ADMM meets the equalities (start state, goal at rest, C3 joints) only to its tolerance;
+        one small projection makes them hold to rounding, so the plan is C3 and starts exactly
+        where the last one was. The move is sub-millimetre; the corridor check runs after it.
+        """
+        pat = self.pattern
+        sel = pat.a_rows < self.n_eq
+        E = np.zeros((self.n_eq, self.n_p))
+        E[pat.a_rows[sel], pat.a_cols[sel]] = a_values[sel]
+        p = x[: self.n_p]
+        fix = E.T @ np.linalg.solve(E @ E.T, E @ p - target)
+        out = x.copy()
+        out[: self.n_p] = p - fix
+        return out
 
     def _start_points(self, start: NDArray[np.float64], T0: float) -> NDArray[np.float64]:
         """P_0, P_1, P_2 of segment 0 implied by the start p, v, a (Bezier endpoint derivatives)."""
@@ -422,11 +442,13 @@ class Planner:
         self._last_route = guidance_path(self.roadmap, self.cost_to_go, p)
         return self._last_route
 
-    def _follower_lag(self, velocity: NDArray[np.float64]) -> float:
+    def _follower_lag(self, velocity: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Steady lag of a follower on the Section 5 P-law behind its slot: v / k_track."""
         fc = self.cfg.followers
         if fc.control != "velocity":
-            return 0.0
-        return min(float(np.linalg.norm(velocity)), fc.max_speed_mps) / fc.gain
+            return np.zeros_like(velocity)
+        speed = float(np.linalg.norm(velocity))
+        return velocity * (min(speed, fc.max_speed_mps) / max(speed, 1e-9) / fc.gain)
 
     def initial_size(self, t0: float) -> SizeTransition:
         """The size before the first plan: nominal, at rest."""
@@ -499,15 +521,17 @@ class Planner:
         for attempt, (split, stretch) in enumerate(RETRIES[: pc.max_retries + 1]):
             legs, _ = cut_horizon(_split_first_leg(path, split), pc.horizon_m, pc.segments)
             t_c = time.perf_counter()
-            # The formation flying now must fit the first cell (eq. 8 from t_k on): size d_r(t0),
-            # plus the lag of followers on the Section 5 P-law, v / k_track, behind their slots.
-            d_now = float(size.eval(t0)) + self._follower_lag(start[1])
+            # The formation flying now must fit the first cell (eq. 8 from t_k on): balls of
+            # radius d_r(t0) around the leader's reference and around where followers on the
+            # Section 5 P-law trail their slots (v / k_track behind).
+            d_now = float(size.eval(t0))
+            footprint = np.stack([start[0], start[0] - self._follower_lag(start[1])])
             corridor = build_corridor(
                 legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance,
-                keep=(start[0], d_now + pc.margin_m),
+                keep=(footprint, d_now + pc.margin_m),
             )  # fmt: skip
             corridor_ms += (time.perf_counter() - t_c) * 1e3
-            if corridor.polytopes[0].excursion(start[0])[0] + d_now + pc.margin_m > 1e-9:
+            if corridor.polytopes[0].excursion(footprint).max() + d_now + pc.margin_m > 1e-9:
                 # an obstacle closer than the formation flying now: no QP can fix that
                 last_error = PlanningError(
                     f"the formation (footprint {d_now:.3f} m) does not fit the first corridor cell"
@@ -539,16 +563,17 @@ class Planner:
                     pc.jerk_cost == "exact",
                 )  # fmt: skip
                 res = solver.solve(*values)
+                a_vals, eq_target = values[2], values[3][: qp.n_eq]
                 qp_ms += res.solve_ms
                 iterations += res.iterations
-                P, d_k, excursion = self._read(res.x, qp, origin, A, b, alpha - pc.margin_m, beta)
+                x = qp.exact_equalities(res.x, a_vals, eq_target)
+                P, d_k, excursion = self._read(x, qp, origin, A, b, alpha - pc.margin_m, beta)
                 if excursion > MAX_EXCURSION_M:
                     res = solver.refine()
                     qp_ms += res.solve_ms
                     iterations += res.iterations
-                    P, d_k, excursion = self._read(
-                        res.x, qp, origin, A, b, alpha - pc.margin_m, beta
-                    )
+                    x = qp.exact_equalities(res.x, a_vals, eq_target)
+                    P, d_k, excursion = self._read(x, qp, origin, A, b, alpha - pc.margin_m, beta)
             except PlanningError as exc:
                 last_error = exc
                 continue
