@@ -123,14 +123,12 @@ class TrajectoryQp:
             cols.append(c.ravel())
 
         # boundary: start order r uses P[0, 0..r], end order r uses P[M-1, n-r..n]
-        self.boundary_rows = []
         for side in ("start", "end"):
             for order in range(3):
                 for k in range(D):
                     js = np.arange(order + 1) if side == "start" else np.arange(n - order, n + 1)
                     seg = 0 if side == "start" else M - 1
                     add(np.full(len(js), row), pid[seg, js, k])
-                    self.boundary_rows.append((side, order, k, row))
                     row += 1
         # joints: p_m^(r)(T_m) - p_{m+1}^(r)(0) = 0, r = 0..3
         self.joint_start = row
@@ -201,6 +199,19 @@ class TrajectoryQp:
             a_cols=np.concatenate(cols).astype(np.int64),
         )
         self._unit_d = {r: derivative_matrix(n, r, 1.0) for r in range(4)}
+        # Value templates of the equality rows, in row order, with the power of the duration
+        # each entry is divided by (derivative order r: 1 / T^r).
+        unit = self._unit_d
+        self._start_vals = np.concatenate([np.tile(unit[r][0, : r + 1], D) for r in range(3)])
+        self._start_pow = np.concatenate([np.full(D * (r + 1), r) for r in range(3)])
+        self._end_vals = np.concatenate([np.tile(unit[r][-1, n - r :], D) for r in range(3)])
+        self._end_pow = self._start_pow
+        joint = [np.concatenate([unit[r][-1, n - r :], -unit[r][0, : r + 1]]) for r in range(4)]
+        self._joint_vals = np.concatenate([np.tile(v, D) for v in joint])
+        self._joint_pow = np.concatenate([np.full(D * len(v), r) for r, v in enumerate(joint)])
+        self._joint_next = np.concatenate(
+            [np.tile(np.r_[np.zeros(r + 1, bool), np.ones(r + 1, bool)], D) for r in range(4)]
+        )
 
     def exact_equalities(
         self, x: NDArray[np.float64], a_values: NDArray[np.float64], target: NDArray[np.float64]
@@ -252,26 +263,15 @@ class TrajectoryQp:
         """
         M, n, D, R, S = self.M, self.n, self.dim, self.R, self.SIZE_SAMPLES
         T = durations
-        parts: list[NDArray[np.float64]] = []
-        lo, hi = [], []
-        for side, order, k, _ in self.boundary_rows:
-            dm = self._unit_d[order] / (T[0] if side == "start" else T[-1]) ** order
-            if side == "start":
-                parts.append(dm[0, : order + 1])
-                target = start[order, k]
-            else:
-                parts.append(dm[-1, n - order :])
-                target = goal[k] if order == 0 else 0.0
-            lo.append(target)
-            hi.append(target)
-        for m in range(M - 1):
-            for order in range(4):
-                end = self._unit_d[order][-1, n - order :] / T[m] ** order
-                beg = self._unit_d[order][0, : order + 1] / T[m + 1] ** order
-                v = np.concatenate([end, -beg])
-                parts.extend([v] * D)
-        lo.extend([0.0] * self.n_joint)
-        hi.extend([0.0] * self.n_joint)
+        parts: list[NDArray[np.float64]] = [
+            self._start_vals / T[0] ** self._start_pow,
+            self._end_vals / T[-1] ** self._end_pow,
+        ]
+        if M > 1:  # joint m: end rows of segment m (T_m), minus start rows of m+1 (T_{m+1})
+            Tj = np.where(self._joint_next, T[1:, None], T[:-1, None])
+            parts.append((self._joint_vals / Tj**self._joint_pow).ravel())
+        eq = np.concatenate([start[:3].ravel(), goal, np.zeros(2 * D), np.zeros(self.n_joint)])
+        lo, hi = eq, eq
         corr = np.empty((M, R, n + 1, D + 1))
         corr[..., :D] = A[:, :, None, :]
         corr[..., D] = np.where(b < INFINITY / 2, 1.0, 0.0)[:, :, None]  # padding rows: 0 <= inf
@@ -279,8 +279,8 @@ class TrajectoryQp:
         corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))
         shrink = np.stack([size_beta, -np.ones((M, S))], axis=-1)
         parts.append(shrink.ravel())
-        lo_arr = [np.array(lo), np.full(corr_u.size + M * S, -INFINITY)]
-        hi_arr = [np.array(hi), corr_u.ravel(), -size_alpha.ravel()]
+        lo_arr = [lo, np.full(corr_u.size + M * S, -INFINITY)]
+        hi_arr = [hi, corr_u.ravel(), -size_alpha.ravel()]
         # The start state fixes P_0..P_2 of segment 0, hence its first hodograph points; where
         # those already exceed a limit (a conservative bound: the inherited state itself is
         # within limits), the bound is widened to them, or no plan could ever continue it.
