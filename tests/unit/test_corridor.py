@@ -33,27 +33,25 @@ def test_polytope_normalises_and_shrinks() -> None:
 def test_cells_contain_legs_exclude_obstacles_and_overlap(seed: int) -> None:
     rng = np.random.default_rng(seed)
     dim = 2 if seed % 2 == 0 else 3
+    # a random polyline first, then obstacles placed off it (at least 5 cm of clearance)
+    pts = [np.array([0.0, 0.0, -2.0][:dim])]
+    for _ in range(4):
+        pts.append(pts[-1] + rng.uniform([1.5, -1.5, -0.5][:dim], [3.0, 1.5, 0.5][:dim]))
+    w = np.array(pts)
     obs: list = []
-    for _ in range(8):
+    while len(obs) < 8:
         c = rng.uniform([1, -3, -3][:dim], [11, 3, -1][:dim])
         r = rng.uniform(0.3, 0.8)
         kind = rng.integers(0, 3)
         if kind == 0:
-            obs.append(Circle(c[:2], r))
+            ob = Circle(c[:2], r)
         elif kind == 1 and dim == 3:
-            obs.append(Sphere(c, r))
+            ob = Sphere(c, r)
         else:
-            obs.append(Box(c - r, c + r))
+            ob = Box(c - r, c + r)
+        if ObstacleField.of((ob,)).segment_clearance(w[:-1], w[1:]).min() > 0.05:
+            obs.append(ob)
     field = ObstacleField.of(tuple(obs))
-    # a random polyline, kept only where it is collision-free
-    pts = [np.zeros(dim) + ([0, 0, -2][:dim])]
-    for _ in range(4):
-        nxt = pts[-1] + rng.uniform([1.5, -1.5, -0.5][:dim], [3.0, 1.5, 0.5][:dim])
-        if field.segment_clearance(pts[-1], nxt)[0] > 0.05:
-            pts.append(nxt)
-    if len(pts) < 3:
-        pytest.skip("random polyline blocked")
-    w = np.array(pts)
     cor = build_corridor(w, field, 1.0)
     assert len(cor.polytopes) == len(w) - 1
     s = np.linspace(0, 1, 50)[:, None]
