@@ -405,6 +405,10 @@ class Planner:
         self.path_clearance = pc.zeta * f.d_min_m + r
         self.preferred_clearance = pc.zeta * f.d_nom_m + r
         self.speed = cfg.plan_speed_mps
+        # Section 5 inflates each cell's box by 1.0 m, yet zeta d_nom = 1.1 m: taken literally no
+        # box could ever hold the nominal formation, even in open space. The box is artificial
+        # (obstacles are cut by their own faces), so it is inflated by at least zeta d_nom.
+        self.inflation = max(pc.box_inflation_m, pc.zeta * f.d_nom_m + 2 * pc.margin_m)
         self._solvers: dict[int, tuple[TrajectoryQp, QpSolver]] = {}
         self._last_route: NDArray[np.float64] | None = None
         if f.size_model == "polynomial":
@@ -527,7 +531,7 @@ class Planner:
             d_now = float(size.eval(t0))
             footprint = np.stack([start[0], start[0] - self._follower_lag(start[1])])
             corridor = build_corridor(
-                legs, self.field, pc.box_inflation_m, pc.zeta * f.d_nom_m, self.path_clearance,
+                legs, self.field, self.inflation, pc.zeta * f.d_nom_m, self.path_clearance,
                 keep=(footprint, d_now + pc.margin_m),
             )  # fmt: skip
             corridor_ms += (time.perf_counter() - t_c) * 1e3
