@@ -30,7 +30,9 @@ def test_system_clock_sleep_until_reaches_the_time() -> None:
         return clock.now() - target
 
     late = asyncio.run(main())
-    assert 0.0 <= late < 0.05  # asyncio timers are ms-accurate; 50 ms allows a loaded CI box
+    # never early; how late is the scheduler's business (measured in bench/swarm.py), so only a
+    # sanity bound here, loose enough for a loaded 2-core CI machine
+    assert 0.0 <= late < 1.0
 
 
 def test_sleep_until_rejects_non_finite_times() -> None:
