@@ -289,16 +289,17 @@ def _stretched(
     if length < 1e-9:
         return a, b
     u = (b - a) / length
-    ends = []
-    for p, sign in ((a, -1.0), (b, 1.0)):
-        e = ext
-        while e > 0.02:
-            q = p + sign * e * u
-            if field.segment_clearance(p, q)[0] >= clearance:
-                break
-            e *= 0.5
-        ends.append(p + sign * e * u if e > 0.02 else p)
-    return ends[0], ends[1]
+    # every candidate (each end, ext halved down to ~2 cm) in one batched clearance query
+    steps = ext * 0.5 ** np.arange(int(np.log2(max(ext, 0.02) / 0.02)) + 1)
+    starts = np.vstack([np.repeat(a[None], len(steps), 0), np.repeat(b[None], len(steps), 0)])
+    signs = np.r_[-np.ones(len(steps)), np.ones(len(steps))]
+    ends = starts + (signs * np.tile(steps, 2))[:, None] * u
+    ok = (field.segment_clearance(starts, ends) >= clearance).reshape(2, len(steps))
+    out = []
+    for side, p in enumerate((a, b)):
+        hit = np.flatnonzero(ok[side])  # the longest extension that keeps clearance
+        out.append(ends[side * len(steps) + hit[0]] if hit.size else p)
+    return out[0], out[1]
 
 
 def polytopes_intersect(p: Polytope, q: Polytope) -> bool:

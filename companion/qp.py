@@ -88,7 +88,7 @@ class QpSolver:
         eps_rel=2e-4,
         polishing=True,
         polish_refine_iter=5,
-        max_iter=20000,
+        max_iter=8000,  # a replan that needs more is better retried than waited for
         verbose=False,
         warm_starting=True,
         adaptive_rho=True,
