@@ -1,6 +1,6 @@
 """Benchmark of the batch simulator and the consensus estimator (issue 3).
 
-    .venv/bin/python bench/batch.py [--repeat 3]
+    .venv/bin/python -m bench.batch [--repeat 3]
 
 - paper scenario (configs/paper.toml, 70 s simulated), figures excluded: wall time and real-time
   factor, both estimation modes; "warm" reuses a Planner whose roadmap is already built (what a

@@ -1,7 +1,7 @@
 """Benchmark of the leader's replanning pipeline (issue 2): guidance path + eq. (12), corridor
 (13)-(14) and the QP (16), as the leader runs it.
 
-    .venv/bin/python bench/planner.py [--missions 20]
+    .venv/bin/python -m bench.planner [--missions 20]
 
 Each mission flies the scenario by receding horizon (replan every T_replan from the reference
 state of the plan in force, keeping it when a replan is refused) from a start perturbed by a few

@@ -9,7 +9,7 @@
    sending its answers and telemetry streams over a real UDP socket. Target >= 20,000.
 
 The last line of output is one JSON object with rtf_1, rtf_10, rtf_100, mavlink_msgs_per_s
-(and the parts). Usage: python bench/sitl.py [--seconds 5] [--quick]
+(and the parts). Usage: python -m bench.sitl [--seconds 5] [--quick]
 """
 
 from __future__ import annotations
