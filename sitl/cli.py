@@ -9,6 +9,16 @@ from pathlib import Path
 from companion.cli_common import add_common_arguments, guarded, load_config, setup_logging
 
 
+def _vehicle_ids(text: str) -> set[int]:
+    try:
+        ids = {int(v) for v in text.split(",") if v.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected vehicle ids like 1,2 — got {text!r}") from None
+    if any(i < 0 for i in ids):
+        raise argparse.ArgumentTypeError(f"vehicle ids are >= 0, got {text!r}")
+    return ids
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sitl",
@@ -31,8 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     up.add_argument(
         "--mavsdk-vehicles",
-        default="",
-        help="comma-separated vehicle ids that use the mavsdk backend",
+        default=set(),
+        type=_vehicle_ids,
+        help="comma-separated vehicle ids that use the mavsdk backend, e.g. 1,2",
     )
     up.add_argument("--no-plots", action="store_true", help="skip the figures")
 
@@ -94,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         from sitl.launch import run_up
 
-        mavsdk_ids = {int(v) for v in args.mavsdk_vehicles.split(",") if v.strip()}
+        mavsdk_ids = args.mavsdk_vehicles
         return run_up(
             cfg,
             config_path=Path(args.config),
