@@ -1,0 +1,353 @@
+"""Benchmark of the network emulator (`sitl.router`) over loopback with real Zenoh.
+
+A router process (`sitl.router.run_router`, as `sitl router` runs it) and one Zenoh client
+session per vehicle (1 leader + 24 followers) in this process, on a sparse paper-like topology
+(three modes, each a tree rooted at the one follower with leader access, every follower with one
+or two in-neighbours, switching every 1.2 s):
+
+1. **added latency**: d̄ = 0, no loss, every vehicle publishing at 50 Hz; arrival time at the
+   receiver minus the sender's stamp (the whole client -> router -> client path);
+2. **injected-delay accuracy**: d̄ = 0.1 s uniform; |arrival - scheduled delivery time| (the
+   router attaches the scheduled time to every delivery);
+3. **maximum sustained deliveries per second**: a full mesh (every message to every other
+   follower), d̄ = 0, the publish rate doubled until the router falls behind (fewer than 99 % of
+   the expected deliveries arrive, or a standing queue lifts the median latency above 5 ms).
+
+Alongside, a separate process sleeping 1 ms in a loop measures how late the host itself wakes a
+thread (``host_wakeup_*``) and records every stall over 2 ms. On a shared VM such stalls (tens
+of ms, several per second, hitting every process) set the tail: each one makes every message
+in flight late. The figures are reported as measured, and again without the samples whose
+flight overlapped a host stall (``*_without_host_stalls``), which is the router's own share.
+
+Figures go to stdout; the last line is one JSON object with ``added_latency_p50_ms``,
+``added_latency_p99_ms``, ``delay_error_p99_ms``, ``max_deliveries_per_s`` (and more).
+Run: ``.venv/bin/python -m bench.router [--quick]`` (about a minute; ``--quick`` about 30 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from companion.config import ScenarioConfig, load, to_table, with_overrides
+from companion.transport import enqueue_callback, open_session, rx_subscription, tx_key
+from companion.wire import HEADER, Kind, encode
+
+ROOT = Path(__file__).resolve().parents[1]
+N_FOLLOWERS = 24
+PAYLOAD_LEN = 9  # the paper's point-mode signal (3 dim + 3 values, dim = 2)
+ROUTER_SCRIPT = """
+import json, sys
+from pathlib import Path
+from companion.config import parse
+from sitl.router import run_router
+cfg = parse(json.loads(Path(sys.argv[1]).read_text()))
+raise SystemExit(run_router(cfg, listen=sys.argv[2], out_dir=Path(sys.argv[3]),
+                            epoch=float(sys.argv[4])))
+"""
+WAKEUP_SCRIPT = """
+import json, sys, time
+end = time.time() + float(sys.argv[1])
+late, stalls = [], []
+while time.time() < end:
+    t = time.time()
+    time.sleep(0.001)
+    now = time.time()
+    late.append(now - t - 0.001)
+    if now - t > 0.003:  # the host kept this thread off the CPU for over 2 ms
+        stalls.append((t, now))
+late.sort()
+n = len(late) - 1
+print(json.dumps({"p50": late[n // 2], "p99": late[int(0.99 * n)], "max": late[-1],
+                  "stalls": stalls}))
+"""
+STALL_MARGIN_S = 0.001  # a sample "meets" a host stall if its flight overlaps it +- this
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def sparse_modes(n: int) -> list[dict[str, Any]]:
+    """Three modes; mode m is a binary tree over the followers rotated to start at its root
+    1 + m n / 3 (the one follower with leader access), plus a chain edge into every other node."""
+    modes = []
+    for m in range(3):
+        root = 1 + (m * n) // 3
+        order = [1 + (root - 1 + k) % n for k in range(n)]
+        edges = [[order[(c - 1) // 2], order[c]] for c in range(1, n)]
+        edges += [
+            [order[c - 1], order[c]] for c in range(3, n, 2) if order[c - 1] != order[(c - 1) // 2]
+        ]
+        modes.append({"edges": edges, "leader_access": [root]})
+    return modes
+
+
+def full_mesh(n: int) -> list[dict[str, Any]]:
+    edges = [[a, b] for a in range(1, n + 1) for b in range(1, n + 1) if a != b]
+    return [{"edges": edges, "leader_access": list(range(1, n + 1))}]
+
+
+def scenario(modes: list[dict[str, Any]], **network: Any) -> ScenarioConfig:
+    base = load(ROOT / "configs" / "paper.toml")
+    angles = [360.0 * k / N_FOLLOWERS for k in range(N_FOLLOWERS)]
+    return with_overrides(
+        base,
+        swarm={"name": "bench"},
+        formation={"angles_deg": angles},
+        network={"modes": modes, "switch_period_s": 1.2, **network},
+    )
+
+
+@contextmanager
+def router_process(cfg: ScenarioConfig, endpoint: str, epoch: float) -> Iterator[dict[str, Any]]:
+    """`run_router` in its own process (as `sitl router` runs it); the yielded dict receives
+    the router's final statistics under "stats" when the block ends."""
+    result: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-router-") as tmp:
+        cfg_path = Path(tmp) / "cfg.json"
+        cfg_path.write_text(json.dumps(to_table(cfg)))
+        out = Path(tmp) / "out"
+        proc = subprocess.Popen(
+            [sys.executable, "-c", ROUTER_SCRIPT, str(cfg_path), endpoint, str(out), repr(epoch)],
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline()  # "router listening on ..." (blocks until ready)
+            if "listening" not in line:
+                raise RuntimeError(f"router did not start: {line!r}")
+            yield result
+        finally:
+            proc.terminate()
+            proc.communicate(timeout=10)
+        stats_file = out / "router_stats.json"
+        result["stats"] = json.loads(stats_file.read_text()) if stats_file.exists() else {}
+
+
+class Receivers:
+    """One client session per receiver; callbacks only record (payload, attachment, arrival)."""
+
+    def __init__(self, name: str, endpoint: str, ids: range) -> None:
+        self.samples: list[tuple[bytes, bytes | None, float]] = []
+        self.sessions = [open_session("client", endpoint) for _ in ids]
+        self.subs = [
+            s.declare_subscriber(rx_subscription(name, i), enqueue_callback(self._on))
+            for s, i in zip(self.sessions, ids, strict=True)
+        ]
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        t = time.time()
+        att = sample.attachment
+        self.samples.append((sample.payload.to_bytes(), None if att is None else att.to_bytes(), t))
+
+    def settle(self, quiet_s: float = 0.3, limit_s: float = 5.0) -> None:
+        """Wait until nothing more arrives for `quiet_s` (at most `limit_s`)."""
+        deadline = time.monotonic() + limit_s
+        count = -1
+        while len(self.samples) != count and time.monotonic() < deadline:
+            count = len(self.samples)
+            time.sleep(quiet_s)
+
+    def take(self) -> list[tuple[bytes, bytes | None, float]]:
+        out, self.samples = self.samples, []
+        return out
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+
+
+def publish_for(
+    name: str, sessions: list[zenoh.Session], rate_hz: float, duration_s: float
+) -> tuple[int, float]:
+    """Every vehicle publishes at rate_hz for duration_s, staggered over the period; returns the
+    number of messages and the achieved duration."""
+    pubs = [
+        s.declare_publisher(
+            tx_key(name, v), express=True, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        for v, s in enumerate(sessions)
+    ]
+    kinds = [Kind.PARAMS] + [Kind.ESTIMATE] * (len(sessions) - 1)
+    period = 1.0 / rate_hz
+    slot = period / len(pubs)
+    payload = np.zeros(PAYLOAD_LEN)
+    t0 = time.time() + 0.05
+    seq = 0
+    sent = 0
+    while True:
+        tick = t0 + seq * period
+        if tick - t0 >= duration_s:
+            break
+        seq += 1
+        for v, pub in enumerate(pubs):
+            due = tick + v * slot
+            while (wait := due - time.time()) > 0:
+                time.sleep(min(wait, 0.002))
+            pub.put(encode(kinds[v], v, seq, time.time(), payload))
+            sent += 1
+    for p in pubs:
+        p.undeclare()
+    return sent, time.time() - t0
+
+
+def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[str, Any]:
+    """One router process, one publish run; latency and delivery figures."""
+    name = cfg.swarm.name
+    endpoint = free_endpoint()
+    epoch = time.time()
+    with router_process(cfg, endpoint, epoch) as router:
+        receivers = Receivers(name, endpoint, range(1, N_FOLLOWERS + 1))
+        senders = [open_session("client", endpoint) for _ in range(N_FOLLOWERS + 1)]
+        try:
+            time.sleep(0.5)  # let the subscriptions propagate to the router
+            receivers.take()
+            wakeup = subprocess.Popen(
+                [sys.executable, "-c", WAKEUP_SCRIPT, str(duration_s)],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            sent, span = publish_for(name, senders, rate_hz, duration_s)
+            host = json.loads(wakeup.communicate(timeout=30)[0])
+            receivers.settle()
+            samples = receivers.take()
+        finally:
+            for s in senders:
+                s.close()
+            receivers.close()
+    stats = router["stats"]
+    stamps = np.array([HEADER.unpack_from(p)[5] for p, _, _ in samples])
+    arrivals = np.array([t for _, _, t in samples])
+    sched = np.array([struct.unpack("<d", a)[0] if a else np.nan for _, a, _ in samples])
+    # Samples in flight while the host stalled every process (seen by the wake-up probe).
+    stalled = np.zeros(len(samples), dtype=bool)
+    for t0, t1 in host["stalls"]:
+        stalled |= (stamps <= t1 + STALL_MARGIN_S) & (arrivals >= t0 - STALL_MARGIN_S)
+    return {
+        "sent": sent,
+        "span_s": span,
+        "received": len(samples),
+        "router_delivered": stats.get("delivered"),
+        "router_timing_ms": stats.get("timing_error_ms"),
+        "latency_ms": 1e3 * (arrivals - stamps),
+        "error_ms": 1e3 * np.abs(arrivals - sched),
+        "host_wakeup_ms": [1e3 * host[k] for k in ("p50", "p99", "max")],
+        "host_stall_s": sum(t1 - t0 for t0, t1 in host["stalls"]),
+        "stalled": stalled,
+    }
+
+
+def pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else float("nan")
+
+
+def host_line(r: dict[str, Any]) -> str:
+    p50, p99, mx = r["host_wakeup_ms"]
+    share = 100 * float(np.mean(r["stalled"])) if len(r["stalled"]) else 0.0
+    return (
+        f"host wake-up lateness p50 {p50:.3f} ms, p99 {p99:.2f} ms, max {mx:.1f} ms, "
+        f"stalled {r['host_stall_s']:.2f} s in all, {share:.1f} % of samples in flight then"
+    )
+
+
+def calm(x: np.ndarray, r: dict[str, Any]) -> np.ndarray:
+    """`x` without the samples that were in flight during a host stall."""
+    return x[~r["stalled"]]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description="Benchmark of the lossy / delaying Zenoh router.")
+    ap.add_argument("--quick", action="store_true", help="shorter phases")
+    args = ap.parse_args()
+    dur = 3.0 if args.quick else 8.0
+    result: dict[str, Any] = {"load_average_start": os.getloadavg()[0]}
+
+    cfg = scenario(sparse_modes(N_FOLLOWERS), delay_max_s=0.0)
+    r = run_phase(cfg, 50.0, dur)
+    lat = r["latency_ms"]
+    print(
+        f"[1] d_bar=0, 1+{N_FOLLOWERS} vehicles at 50 Hz, sparse topology: {r['sent']} sent, "
+        f"{r['received']} deliveries ({r['received'] / r['span_s']:.0f}/s, router "
+        f"{r['router_delivered']}); added latency p50 {pct(lat, 50):.3f} ms, "
+        f"p99 {pct(lat, 99):.3f} ms, max {pct(lat, 100):.1f} ms; {host_line(r)}"
+    )
+    quiet = calm(lat, r)
+    print(
+        f"    without the {int(r['stalled'].sum())} samples in flight during host stalls: "
+        f"p50 {pct(quiet, 50):.3f} ms, p99 {pct(quiet, 99):.3f} ms, max {pct(quiet, 100):.2f} ms"
+    )
+    result["added_latency_p50_ms"] = pct(lat, 50)
+    result["added_latency_p99_ms"] = pct(lat, 99)
+    result["added_latency_max_ms"] = pct(lat, 100)
+    result["added_latency_p99_ms_without_host_stalls"] = pct(quiet, 99)
+    result["host_wakeup_p99_ms"] = r["host_wakeup_ms"][1]
+    result["host_stall_s"] = r["host_stall_s"]
+
+    cfg = scenario(sparse_modes(N_FOLLOWERS), delay_max_s=0.1)
+    r = run_phase(cfg, 50.0, dur)
+    err, lat = r["error_ms"], r["latency_ms"]
+    print(
+        f"[2] d_bar=0.1 s uniform: {r['received']} deliveries; |delivered - scheduled| "
+        f"p50 {pct(err, 50):.3f} ms, p99 {pct(err, 99):.3f} ms, max {pct(err, 100):.1f} ms; "
+        f"delays {pct(lat, 0):.1f}..{pct(lat, 100):.1f} ms; router put lateness "
+        f"{r['router_timing_ms']}; {host_line(r)}"
+    )
+    quiet = calm(err, r)
+    print(
+        f"    without the {int(r['stalled'].sum())} samples in flight during host stalls: "
+        f"|delivered - scheduled| p99 {pct(quiet, 99):.3f} ms, max {pct(quiet, 100):.2f} ms"
+    )
+    result["delay_error_p50_ms"] = pct(err, 50)
+    result["delay_error_p99_ms"] = pct(err, 99)
+    result["delay_error_p99_ms_without_host_stalls"] = pct(quiet, 99)
+    result["delivered_delay_max_ms"] = pct(lat, 100)
+
+    cfg = scenario(full_mesh(N_FOLLOWERS), delay_max_s=0.0)
+    best, rate = 0.0, 5.0
+    while rate <= 320.0:
+        r = run_phase(cfg, rate, min(dur, 4.0))
+        # Each follower's message goes to the N - 1 others, the leader's to all N followers.
+        rounds = r["sent"] / (N_FOLLOWERS + 1)
+        expected = rounds * (N_FOLLOWERS * (N_FOLLOWERS - 1) + N_FOLLOWERS)
+        ratio = r["received"] / expected
+        p50, p99 = pct(r["latency_ms"], 50), pct(r["latency_ms"], 99)
+        per_s = r["received"] / r["span_s"]
+        # Falling behind builds a standing queue: the median latency then grows with the run.
+        ok = ratio >= 0.99 and p50 <= 5.0
+        print(
+            f"[3] full mesh at {rate:.0f} Hz per vehicle: {per_s:.0f} deliveries/s, "
+            f"{100 * ratio:.1f} % of expected, latency p50 {p50:.2f} ms p99 {p99:.1f} ms -> "
+            f"{'sustained' if ok else 'falls behind'}"
+        )
+        if not ok:
+            break
+        best = max(best, per_s)
+        rate *= 2
+    result["max_deliveries_per_s"] = best
+    result["load_average_end"] = os.getloadavg()[0]
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

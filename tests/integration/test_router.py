@@ -1,0 +1,550 @@
+"""The network emulator (sitl.router) over loopback with real Zenoh: delay and loss statistics,
+exactly-once delivery, topology gating, malformed input, and a router restart.
+
+Receivers here are raw Zenoh subscribers that stamp each sample's arrival in the callback and
+keep the router's attached scheduled delivery time, so the measurements do not depend on the
+transport under test elsewhere. Timing-sensitive tests run the router in its own process, as
+`sitl router` does in a real run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from companion.config import ScenarioConfig, with_overrides
+from companion.topology import Schedule
+from companion.transport import (
+    SwarmMonitor,
+    ZenohTransport,
+    enqueue_callback,
+    open_session,
+    rx_subscription,
+    tx_key,
+)
+from companion.wire import HEADER, Kind, Rules, encode
+from sitl.launch import write_scenario
+from sitl.router import STATS_FILE, Router
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+N = 4
+LEN = 9
+WAIT_S = 10.0
+FULL_MESH = [
+    {
+        "edges": [[a, b] for a in range(1, N + 1) for b in range(1, N + 1) if a != b],
+        "leader_access": list(range(1, N + 1)),
+    }
+]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_for(cond: Callable[[], Any], timeout: float = WAIT_S, period: float = 0.02) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"condition not met within {timeout} s")
+        time.sleep(period)
+
+
+PROBE_SCRIPT = """
+import sys, time
+end = time.time() + float(sys.argv[1])
+late = []
+while time.time() < end:
+    t = time.time()
+    time.sleep(0.001)
+    late.append(time.time() - t - 0.001)
+late.sort()
+print(late[int(0.99 * (len(late) - 1))])
+"""
+HOST_P99_LIMIT_S = 0.010  # beyond this the host, not the router, decides the timing
+
+
+@contextmanager
+def host_probe(duration_s: float) -> Iterator[dict[str, float]]:
+    """How late the host wakes a sleeping thread while the block runs (a separate process
+    sleeping 1 ms in a loop); the yielded dict receives "p99" (s) when the block ends."""
+    result: dict[str, float] = {}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", PROBE_SCRIPT, str(duration_s)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        yield result
+    finally:
+        out, _ = proc.communicate(timeout=duration_s + 30)
+        result["p99"] = float(out)
+
+
+def skip_timing_if_host_overloaded(probe: dict[str, float], detail: Any) -> None:
+    """Timing checks judge the router only when the host itself keeps time: on a host so
+    loaded that a bare sleeping thread wakes more than 10 ms late (p99), skip them, saying so
+    (every other check of the test has run by then)."""
+    if probe["p99"] > HOST_P99_LIMIT_S:
+        pytest.skip(
+            f"host overloaded: a sleeping thread woke {1e3 * probe['p99']:.0f} ms late (p99), "
+            f"timing not judged ({detail})"
+        )
+
+
+def scenario(paper: ScenarioConfig, name: str, **network: Any) -> ScenarioConfig:
+    return with_overrides(paper, swarm={"name": name}, network=network)
+
+
+@contextmanager
+def router_process(
+    cfg: ScenarioConfig, endpoint: str, tmp: Path
+) -> Iterator[subprocess.Popen[str]]:
+    """`sitl router CONFIG --listen ENDPOINT --out DIR` as a real process; SIGTERM at the end."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    path = write_scenario(cfg, tmp / f"{cfg.swarm.name}.toml")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl.cli",
+            "router",
+            str(path),
+            "--listen",
+            endpoint,
+            "--out",
+            str(tmp / "router"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    try:
+        wait_for(lambda: _listening(endpoint) or proc.poll() is not None, timeout=20.0)
+        assert proc.poll() is None, proc.communicate()[1]
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+
+
+def _listening(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, int(port))) == 0
+
+
+@dataclass
+class Sample:
+    receiver: int
+    sender: int
+    seq: int
+    stamp: float  # the sender's clock when it published
+    scheduled: float  # the router's delivery time (attachment)
+    arrival: float  # our clock in the callback
+
+
+class Receivers:
+    """Raw subscribers on rx/<i>/* for i in `ids`, one session each (like the companions)."""
+
+    def __init__(self, name: str, endpoint: str, ids: range) -> None:
+        self.raw: list[tuple[str, bytes, bytes | None, float]] = []
+        self.sessions = [open_session("client", endpoint) for _ in ids]
+        self.subs = [
+            s.declare_subscriber(rx_subscription(name, i), enqueue_callback(self._on))
+            for s, i in zip(self.sessions, ids, strict=True)
+        ]
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        self.raw.append(
+            (str(sample.key_expr), sample.payload.to_bytes(), att and att.to_bytes(), time.time())
+        )
+
+    def samples(self) -> list[Sample]:
+        out = []
+        for key, data, att, arrival in list(self.raw):
+            *_, receiver, sender = key.split("/")
+            _, _, _, hdr_sender, seq, stamp, _ = HEADER.unpack_from(data)
+            assert att is not None and int(sender) == hdr_sender
+            (scheduled,) = struct.unpack("<d", att)
+            out.append(Sample(int(receiver), int(sender), seq, stamp, scheduled, arrival))
+        return out
+
+    def settled(self, quiet_s: float = 0.4) -> list[Sample]:
+        """The samples once nothing more arrived for `quiet_s` (bounded wait)."""
+        deadline = time.monotonic() + WAIT_S
+        count = -1
+        while len(self.raw) != count and time.monotonic() < deadline:
+            count = len(self.raw)
+            time.sleep(quiet_s)
+        return self.samples()
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+
+
+class Senders:
+    """One session per vehicle publishing well-formed messages on tx/<id>."""
+
+    def __init__(self, name: str, endpoint: str, n_vehicles: int) -> None:
+        self.sessions = [open_session("client", endpoint) for _ in range(n_vehicles)]
+        # BLOCK: a stalled test process must not drop what it claims to have sent.
+        self.pubs = [
+            s.declare_publisher(
+                tx_key(name, v), express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for v, s in enumerate(self.sessions)
+        ]
+        self.seq = 0
+
+    def run(self, rate_hz: float, duration_s: float) -> list[tuple[int, int, float]]:
+        """Everyone publishes at rate_hz, staggered; returns (sender, seq, stamp) of each."""
+        sent = []
+        period = 1.0 / rate_hz
+        t0 = time.time()
+        while time.time() - t0 < duration_s:
+            self.seq += 1
+            tick = t0 + (self.seq - 1) * period
+            for v, pub in enumerate(self.pubs):
+                due = tick + v * period / len(self.pubs)
+                while (wait := due - time.time()) > 0:
+                    time.sleep(wait)
+                stamp = time.time()
+                kind = Kind.PARAMS if v == 0 else Kind.ESTIMATE
+                pub.put(encode(kind, v, self.seq, stamp, np.full(LEN, float(self.seq))))
+                sent.append((v, self.seq, stamp))
+        return sent
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+
+
+@contextmanager
+def swarm(name: str, endpoint: str) -> Iterator[tuple[Senders, Receivers]]:
+    senders = Senders(name, endpoint, N + 1)
+    receivers = Receivers(name, endpoint, range(1, N + 1))
+    try:
+        time.sleep(0.5)  # the subscriptions reach the router
+        yield senders, receivers
+    finally:
+        senders.close()
+        receivers.close()
+
+
+# --- statistics of delays and losses --------------------------------------------------------
+
+
+def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_path) -> None:
+    d_bar, loss = 0.05, 0.10
+    cfg = scenario(paper_config, "stat", modes=FULL_MESH, delay_max_s=d_bar, loss=loss)
+    endpoint = free_endpoint()
+    with router_process(cfg, endpoint, tmp_path), swarm("stat", endpoint) as (tx, rx):
+        with host_probe(3.0) as probe:
+            sent = tx.run(rate_hz=250.0, duration_s=3.0)
+        samples = rx.settled()
+    offered = sum(N if v == 0 else N - 1 for v, _, _ in sent)
+    assert offered >= 10_000
+    delivered = {(s.receiver, s.sender, s.seq) for s in samples}
+    assert len(delivered) == len(samples)  # no duplication configured
+    measured_loss = 1.0 - len(delivered) / offered
+    assert abs(measured_loss - loss) <= 0.015, measured_loss
+
+    stats = json.loads((tmp_path / "router" / STATS_FILE).read_text())
+    # The router's own decisions: every drawn delay in [0, d_bar], filling the interval.
+    edges = stats["edges"].values()
+    assert max(e["delay_max_ms"] for e in edges) <= 1e3 * d_bar
+    hist = np.sum([e["delay_hist"] for e in edges], axis=0)
+    assert np.all(np.abs(hist / hist.sum() - 0.1) < 0.02), hist  # uniform: 10 % per bin
+
+    # What the receivers see: never early, never before it was sent.
+    delays = np.array([s.arrival - s.stamp for s in samples])
+    applied = np.array([s.scheduled - s.stamp for s in samples])
+    late = np.array([s.arrival - s.scheduled for s in samples])
+    assert delays.min() >= 0.0 and applied.min() >= 0.0 and late.min() >= -1e-4
+    # Within d_bar + 2 ms: on an idle host every sample is. A shared host (the 2-vCPU VM this
+    # suite is developed on) stalls *every* process for 10-50 ms several times a second, which
+    # a bare `time.sleep(0.001)` loop sees as well, and every message in flight during a stall
+    # arrives late; so the test asserts that the typical delivery is on time and most are within
+    # the bound, and `bench/router.py` reports the tail next to the host's own stalls.
+    within = float(np.mean(delays <= d_bar + 0.002))
+    detail = (within, np.percentile(1e3 * late, [50, 90, 99, 100]).round(2))
+    assert stats["dropped"]["loss"] == offered - len(delivered)
+    assert stats["delivered"] == len(delivered) and stats["offered"] == offered
+    skip_timing_if_host_overloaded(probe, detail)
+    assert np.median(late) <= 0.001 and within >= 0.75, detail
+
+
+def test_zero_delay_no_loss_exactly_once_in_order(paper_config, tmp_path) -> None:
+    cfg = scenario(paper_config, "exact", modes=FULL_MESH, delay_max_s=0.0)
+    endpoint = free_endpoint()
+    with router_process(cfg, endpoint, tmp_path), swarm("exact", endpoint) as (tx, rx):
+        sent = tx.run(rate_hz=200.0, duration_s=1.5)
+        samples = rx.settled()
+    per_sender = {v: [seq for s, seq, _ in sent if s == v] for v in range(N + 1)}
+    for i in range(1, N + 1):
+        for j in range(N + 1):
+            got = [s.seq for s in samples if s.receiver == i and s.sender == j]
+            assert got == ([] if i == j else per_sender[j]), (i, j)
+    assert all(s.scheduled >= s.stamp for s in samples)
+
+
+def test_fixed_delay_duplication_and_fifo_links(paper_config) -> None:
+    d_bar = 0.05
+    cfg = scenario(
+        paper_config,
+        "dup",
+        modes=FULL_MESH,
+        delay_max_s=d_bar,
+        delay_model="fixed",
+        duplicate=0.5,
+        reorder=False,
+    )
+    endpoint = free_endpoint()
+    router = Router(cfg, listen=endpoint)
+    router.start()
+    try:
+        with swarm("dup", endpoint) as (tx, rx), host_probe(1.0) as probe:
+            sent = tx.run(rate_hz=100.0, duration_s=1.0)
+            samples = rx.settled()
+        stats = router.stats()
+    finally:
+        router.stop()
+    offered = sum(N if v == 0 else N - 1 for v, _, _ in sent)
+    assert stats["offered"] == offered and len(samples) == stats["delivered"]
+    assert abs(stats["duplicated"] / offered - 0.5) < 0.1
+    assert len(samples) == offered + stats["duplicated"]
+    applied = np.array([s.scheduled - s.stamp for s in samples])
+    assert applied.min() >= d_bar
+    for i in range(1, N + 1):
+        for j in range(N + 1):
+            link = [s for s in samples if (s.receiver, s.sender) == (i, j)]
+            assert [s.seq for s in link] == sorted(s.seq for s in link)  # FIFO: never reordered
+    copies = {}
+    for s in samples:
+        copies[(s.receiver, s.sender, s.seq)] = copies.get((s.receiver, s.sender, s.seq), 0) + 1
+    assert set(copies.values()) == {1, 2}
+    skip_timing_if_host_overloaded(probe, np.median(applied))
+    assert np.median(applied) - d_bar < 0.002  # fixed: d_bar plus one loopback hop
+
+
+# --- gating by the topology schedule -------------------------------------------------------
+
+
+def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) -> None:
+    """Paper modes (41)/(42), switching every 0.3 s: a receiver gets a sender's messages only
+    while that edge (or mu for the leader) is active."""
+    period, d_bar = 0.3, 0.03
+    cfg = scenario(paper_config, "gate", switch_period_s=period, delay_max_s=d_bar)
+    endpoint = free_endpoint()
+    epoch = time.time() + 0.8
+    router = Router(cfg, listen=endpoint, epoch=epoch)
+    router.start()
+    try:
+        with swarm("gate", endpoint) as (tx, rx), host_probe(3 * 3 * period) as probe:
+            time.sleep(max(0.0, epoch - time.time()))
+            sent = tx.run(rate_hz=200.0, duration_s=3 * 3 * period)  # every mode three times
+            samples = rx.settled()
+        stats = router.stats()
+    finally:
+        router.stop()
+    schedule = Schedule.from_config(cfg.network, N)
+    assert samples
+    on_time = 0
+    for s in samples:
+        # The router's decision: the edge is active when the message is delivered.
+        assert schedule.can_receive(s.scheduled - epoch, s.receiver, s.sender), s
+        on_time += schedule.can_receive(s.arrival - epoch - 0.002, s.receiver, s.sender)
+    # Every edge of every mode delivered during each of its windows; no other pair ever did
+    # (windows the senders covered entirely: under load they may start after the epoch).
+    first, last = sent[0][2] - epoch, sent[-1][2] - epoch
+    starts, ends, _ = schedule.pieces(last + period)
+    covered = [(t0, t1) for t0, t1 in zip(starts, ends, strict=True) if first <= t0 and t1 <= last]
+    assert len(covered) >= 6
+    for t0, t1 in covered:
+        # The mode at mid-window: at a boundary a rounded start may read the previous mode.
+        m = schedule.mode_index_at(0.5 * (t0 + t1))
+        receive = schedule.modes[m].receive
+        for i in range(1, N + 1):
+            for j in range(N + 1):
+                n = sum(
+                    1
+                    for s in samples
+                    if (s.receiver, s.sender) == (i, j) and t0 <= s.scheduled - epoch < t1
+                )
+                assert (n > 0) == bool(receive[i, j]), (t0, m, i, j, n)
+    assert stats["dropped"]["inactive"] > 0
+    # And what we observe: it arrived while the edge was on (2 ms transit allowed; see the
+    # delay test for why a few percent may arrive late on a shared host).
+    skip_timing_if_host_overloaded(probe, on_time / len(samples))
+    assert on_time >= 0.9 * len(samples), on_time / len(samples)
+
+
+# --- malformed input ------------------------------------------------------------------------
+
+
+def test_malformed_publishes_are_counted_and_never_reach_the_estimator(
+    paper_config, tmp_path
+) -> None:
+    # A generous age limit: a host stall must not turn the good message stale.
+    cfg = scenario(paper_config, "bad", modes=FULL_MESH, delay_max_s=0.0, skew_tolerance_s=2.0)
+    endpoint = free_endpoint()
+    router = Router(cfg, listen=endpoint)
+    router.start()
+    rules = Rules.for_data(cfg.network, N + 1, LEN)
+    f1 = ZenohTransport("bad", 1, rules, endpoint=endpoint)
+    attacker = open_session("client", endpoint)
+    try:
+        time.sleep(0.5)
+        now = time.time()
+        good = encode(Kind.PARAMS, 0, 1, now, np.zeros(LEN))
+        rng = np.random.default_rng(1)
+        puts = [
+            (tx_key("bad", 0), rng.bytes(64)),  # random bytes
+            (tx_key("bad", 0), rng.bytes(3)),
+            (tx_key("bad", 0), encode(Kind.PARAMS, 0, 2, now, np.zeros(LEN + 1))),  # length
+            (tx_key("bad", 0), good[:-8] + np.float64(np.nan).tobytes()),  # NaN payload
+            (tx_key("bad", 2), encode(Kind.ESTIMATE, 3, 1, now, np.zeros(LEN))),  # spoofed id
+            (tx_key("bad", 2), encode(Kind.PARAMS, 2, 1, now, np.zeros(LEN))),  # follower's s
+            (tx_key("bad", 0), good),
+            (tx_key("bad", 0), good),  # replay
+            (tx_key("bad", 0), b"\x00" * (1 << 20)),  # 1 MiB
+            ("swarm/bad/tx/intruder", good),  # a key that names no vehicle
+            ("swarm/bad/tx/99", encode(Kind.ESTIMATE, 99, 1, now, np.zeros(LEN))),
+        ]
+        for key, data in puts:
+            attacker.put(key, data)
+        wait_for(lambda: router.stats()["received"] == len(puts))
+        got = wait_for(lambda: f1.stats().received >= 8 and f1.stats())
+        time.sleep(0.2)
+        got = f1.stats()
+        assert got.accepted == 1
+        assert got.rejected == {
+            "bad_magic": 1,
+            "truncated": 1,
+            "bad_length": 1,
+            "non_finite": 1,
+            "sender_mismatch": 1,
+            "wrong_kind": 1,
+            "duplicate": 1,
+        }
+        assert router.stats()["refused"] == {"oversized": 1, "unknown_sender": 2}
+        held = f1.latest(time.time())
+        assert set(held) == {0} and held[0].seq == 1 and np.all(held[0].payload == 0.0)
+        # Router and receiver keep running.
+        attacker.put(tx_key("bad", 0), encode(Kind.PARAMS, 0, 5, time.time(), np.ones(LEN)))
+        assert wait_for(lambda: f1.drain(time.time()).get(0, None) or None).seq in (1, 5)
+        assert wait_for(lambda: f1.latest(time.time())[0].seq == 5)
+        assert router.running
+    finally:
+        attacker.close()
+        f1.close()
+        router.stop()
+
+
+# --- restart ------------------------------------------------------------------------------
+
+
+def test_router_killed_and_restarted_clients_reconnect(paper_config, tmp_path) -> None:
+    cfg = scenario(paper_config, "boot", modes=FULL_MESH, delay_max_s=0.0)
+    endpoint = free_endpoint()
+    rules = Rules.for_data(cfg.network, N + 1, LEN)
+
+    def flows(leader: ZenohTransport, f1: ZenohTransport) -> bool:
+        leader.publish(np.ones(LEN), time.time())
+        return bool(f1.drain(time.time()))
+
+    with router_process(cfg, endpoint, tmp_path) as first:
+        leader = ZenohTransport("boot", 0, rules, endpoint=endpoint)
+        f1 = ZenohTransport("boot", 1, rules, endpoint=endpoint)
+        monitor = SwarmMonitor("boot", N + 1, endpoint=endpoint)
+        try:
+            wait_for(lambda: flows(leader, f1))
+            assert wait_for(monitor.net_stats, timeout=5.0)["swarm"] == "boot"
+            time.sleep(0.2)
+            f1.drain(time.time())  # whatever was still on its way
+            first.kill()  # SIGKILL: no goodbye to the clients
+            first.wait(timeout=5)
+            time.sleep(0.5)
+            leader.publish(np.ones(LEN), time.time())  # into the void, must not raise
+            assert not f1.drain(time.time())
+            with router_process(cfg, endpoint, tmp_path / "second") as second:
+                t0 = time.monotonic()
+                wait_for(lambda: flows(leader, f1), timeout=10.0)
+                log_reconnect = time.monotonic() - t0
+                assert log_reconnect < 10.0
+                assert wait_for(monitor.net_stats, timeout=5.0)["received"] >= 1
+                second.send_signal(signal.SIGTERM)
+                _, err = second.communicate(timeout=10)
+                assert second.returncode == 0, err
+        finally:
+            monitor.close()
+            f1.close()
+            leader.close()
+    stats = json.loads((tmp_path / "second" / "router" / STATS_FILE).read_text())
+    assert stats["delivered"] >= 1 and stats["swarm"] == "boot"
+
+
+# --- configuration errors -----------------------------------------------------------------
+
+
+def test_bad_endpoints_and_traces_are_clear_errors(paper_config, tmp_path) -> None:
+    from companion.errors import ConfigError, TransportError
+    from sitl.router import load_delay_trace, run_router
+
+    with pytest.raises(ConfigError, match="protocol"):
+        run_router(paper_config, listen="127.0.0.1:7447", out_dir=None)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(TransportError, match="cannot listen"):
+            run_router(paper_config, listen=f"tcp/127.0.0.1:{port}", out_dir=tmp_path)
+    assert not (tmp_path / STATS_FILE).exists()  # nothing ran, nothing written
+
+    (tmp_path / "delays.txt").write_text("0.01\n0.02\n0.03\n")
+    cfg = scenario(paper_config, "trace", delay_model="trace", delay_trace="delays.txt")
+    np.testing.assert_allclose(load_delay_trace(cfg, tmp_path / "x.toml"), [0.01, 0.02, 0.03])
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_delay_trace(cfg, ROOT / "nowhere" / "x.toml")
+    (tmp_path / "delays.txt").write_text("# header\n\n")
+    with pytest.raises(ConfigError, match="finite delays"):
+        load_delay_trace(cfg, tmp_path / "x.toml")
+    (tmp_path / "delays.txt").write_text("0.01 # ok\nabc\n")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_delay_trace(cfg, tmp_path / "x.toml")
+    (tmp_path / "delays.txt").write_text("0.01\n-1\n")
+    with pytest.raises(ConfigError, match="finite delays"):
+        load_delay_trace(cfg, tmp_path / "x.toml")
+    with pytest.raises(ConfigError, match="needs the trace"):
+        Router(cfg)
