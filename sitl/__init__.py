@@ -1,1 +1,2 @@
-"""Software-in-the-loop world: quadrotor SITL with a PX4-like MAVLink endpoint, network router, batch sim."""
+"""Software-in-the-loop world: quadrotor SITL with a PX4-like MAVLink endpoint, network router,
+batch simulator, launcher, metrics and figures."""

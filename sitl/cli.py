@@ -65,6 +65,11 @@ def _parser() -> argparse.ArgumentParser:
         "--listen", help="Zenoh endpoint to listen on (default network.router_endpoint)"
     )
     router.add_argument("--out", type=Path, help="folder for the router statistics")
+    router.add_argument(
+        "--epoch",
+        type=float,
+        help="shared-clock time (Unix s) of the topology schedule's t = 0 (default: now)",
+    )
 
     batch = sub.add_parser(
         "batch",
@@ -96,7 +101,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "router":
             from sitl.router import run_router
 
-            return run_router(cfg, listen=args.listen, out_dir=args.out)
+            return run_router(
+                cfg,
+                listen=args.listen,
+                out_dir=args.out,
+                epoch=args.epoch,
+                config_path=Path(args.config),
+            )
         if args.command == "batch":
             from sitl.batch import run_batch_cli
 

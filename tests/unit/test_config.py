@@ -114,11 +114,10 @@ def test_cli_bad_config_exits_2(tmp_path: Path) -> None:
     text = PAPER.read_text().replace("zeta = 1.1", "zeta = -1.0")
     bad.write_text(text)
     for argv in (["sitl", "batch", str(bad)], ["sitl", "router", str(bad)]):
+        code = "import sys; from sitl.cli import main; sys.exit(main(sys.argv[1:]))"
         out = subprocess.run(
-            [sys.executable, "-c", "import sys; from sitl.cli import main; sys.exit(main(sys.argv[1:]))",
-             *argv[1:]],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [sys.executable, "-c", code, *argv[1:]], capture_output=True, text=True, timeout=60
+        )
         assert out.returncode == 2, out.stderr
         lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "planner.zeta: expected > 1, got -1.0" in lines[0]
