@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import struct
 import subprocess
 import sys
@@ -46,6 +45,7 @@ import zenoh
 from companion.config import ScenarioConfig, load, to_table, with_overrides
 from companion.transport import enqueue_callback, open_session, rx_subscription, tx_key
 from companion.wire import HEADER, Kind, encode
+from sitl.ports import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FOLLOWERS = 24
@@ -76,12 +76,6 @@ print(json.dumps({"p50": late[n // 2], "p99": late[int(0.99 * n)], "max": late[-
                   "stalls": stalls}))
 """
 STALL_MARGIN_S = 0.001  # a sample "meets" a host stall if its flight overlaps it +- this
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def sparse_modes(n: int) -> list[dict[str, Any]]:

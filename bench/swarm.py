@@ -51,36 +51,12 @@ from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
 from companion.wire import HEADER, WireError, decode  # noqa: E402
 from sitl.launch import read_series, write_scenario  # noqa: E402
+from sitl.ports import free_port, free_udp_block  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
 MISS_RATIO_MAX = 0.01
 LATENESS_P99_MAX_MS = 2.0
 COL = {name: k for k, name in enumerate(SERIES_COLUMNS)}
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _free_udp_block(n: int) -> int:
-    rng = np.random.default_rng()
-    for _ in range(500):
-        base = int(rng.integers(20000, 60000 - n))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no block of free UDP ports")
 
 
 def scenario(n: int) -> dict[str, Any]:
@@ -105,11 +81,11 @@ def scenario(n: int) -> dict[str, Any]:
         ],
     )
     table["sitl"].update(
-        mavlink_base_port=_free_udp_block(n + 1),
+        mavlink_base_port=free_udp_block(n + 1),
         mavlink_bind_base_port=0,
-        gcs_port=_free_port(socket.SOCK_DGRAM),
+        gcs_port=free_port(socket.SOCK_DGRAM),
     )
-    table["network"]["router_endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
+    table["network"]["router_endpoint"] = f"tcp/127.0.0.1:{free_port()}"
     return table
 
 

@@ -34,6 +34,7 @@ from companion.topology import Schedule
 from companion.transport import LoopbackNetwork
 from companion.wire import Rules
 from sitl.launch import read_series, write_scenario
+from sitl.ports import free_port, free_udp_block
 
 pytestmark = pytest.mark.integration
 
@@ -41,32 +42,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "configs" / "short.toml"
 COLUMNS = node_module.SERIES_COLUMNS
 PHASE = {p.code: p for p in Phase}
-
-
-def free_udp_block(n: int) -> int:
-    """A base port with n consecutive free UDP ports on 127.0.0.1."""
-    rng = np.random.default_rng()
-    for _ in range(200):
-        base = int(rng.integers(20000, 60000 - n))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no block of free UDP ports")
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loopback_config(src: Path, **sections: dict[str, object]) -> ScenarioConfig:

@@ -39,6 +39,7 @@ from companion.transport import (
 )
 from companion.wire import HEADER, Kind, Rules, encode
 from sitl.launch import write_scenario
+from sitl.ports import free_endpoint
 from sitl.router import STATS_FILE, Router
 
 pytestmark = pytest.mark.integration
@@ -53,12 +54,6 @@ FULL_MESH = [
         "leader_access": list(range(1, N + 1)),
     }
 ]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def wait_for(cond: Callable[[], Any], timeout: float = WAIT_S, period: float = 0.02) -> Any:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import time
 from collections.abc import Callable
 from typing import Any
@@ -29,16 +28,12 @@ from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.offboard import Offboard, PositionNedYaw  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
+from sitl.ports import free_udp_port  # noqa: E402
+
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 PAPER = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "paper.toml")
 VEHICLE = 1  # use a follower's endpoint: system id 2, on the port for vehicle 1
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(what: str, fn: Callable[[], Any], timeout: float) -> Any:

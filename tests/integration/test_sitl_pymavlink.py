@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import struct
 import time
 from collections.abc import Callable, Iterator
@@ -23,6 +22,7 @@ from pymavlink import mavutil  # noqa: E402
 from companion.config import load  # noqa: E402
 from companion.frames import GeoOrigin, VehicleFrame, position_mismatch_m  # noqa: E402
 from sitl.autopilot import Fleet  # noqa: E402
+from sitl.ports import free_udp_port
 from sitl.serve import SitlServer  # noqa: E402
 
 pytestmark = pytest.mark.integration
@@ -35,12 +35,6 @@ OFFBOARD = 6 << 16
 LOITER = (4 << 16) | (3 << 24)
 LAND = (4 << 16) | (6 << 24)
 ORIGIN = (2.0, -1.0, 0.0)  # the vehicle's local origin in the scenario frame
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Client:

@@ -8,7 +8,6 @@ a test publishes on ``rx`` keys itself); every wait is bounded.
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -32,6 +31,7 @@ from companion.transport import (
     tx_subscription,
 )
 from companion.wire import Kind, Rules, StatusReport, encode
+from sitl.ports import free_endpoint
 
 N = 4  # followers
 LEN = 9
@@ -49,12 +49,6 @@ def wait_for(cond: Callable[[], Any], timeout: float = WAIT_S, period: float = 0
         if time.monotonic() > deadline:
             pytest.fail(f"condition not met within {timeout} s")
         time.sleep(period)
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 # --- key expressions ---------------------------------------------------------------------------

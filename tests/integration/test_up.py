@@ -40,6 +40,7 @@ from companion.config import ScenarioConfig, load, with_overrides
 from sitl.batch import simulate
 from sitl.launch import write_scenario
 from sitl.metrics import compute_metrics
+from sitl.ports import free_port, free_udp_block
 from sitl.runlog import RunLog, read_run
 from sitl.serve import read_truth
 
@@ -60,41 +61,16 @@ TOLERANCES = {  # |up - batch| over the same window
 }
 
 
-def _free_udp_block(n: int) -> int:
-    rng = np.random.default_rng()
-    for _ in range(200):
-        base = int(rng.integers(20000, 60000 - n))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no block of free UDP ports")
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def up_config(tmp: Path, src: Path, **sections: dict[str, Any]) -> tuple[Path, ScenarioConfig]:
     """An override file of `src` on free ports (so parallel test runs never collide)."""
     cfg = load(src)
     n = cfg.n_followers + 1
     over: dict[str, dict[str, Any]] = {
-        "network": {"router_endpoint": f"tcp/127.0.0.1:{_free_port()}"},
+        "network": {"router_endpoint": f"tcp/127.0.0.1:{free_port()}"},
         "sitl": {
-            "mavlink_base_port": _free_udp_block(n),
+            "mavlink_base_port": free_udp_block(n),
             "mavlink_bind_base_port": 0,
-            "gcs_port": _free_port(socket.SOCK_DGRAM),
+            "gcs_port": free_port(socket.SOCK_DGRAM),
         },
     }
     for name, values in sections.items():

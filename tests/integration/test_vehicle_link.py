@@ -17,7 +17,6 @@ import contextlib
 import logging
 import math
 import os
-import socket
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from companion import config, frames  # noqa: E402
 from companion.errors import LinkError  # noqa: E402
 from companion.link_pymavlink import PymavlinkLink  # noqa: E402
 from companion.vehicle_link import Autopilot, LandedState, SystemStatus, open_link  # noqa: E402
+from sitl.ports import free_udp_port
 
 pytestmark = pytest.mark.integration
 
@@ -43,12 +43,6 @@ TAKEOFF = (4 << 16) | (2 << 24)
 LAND = (4 << 16) | (6 << 24)
 POSCTL = 3 << 16
 GUIDED, AP_LAND, STABILIZE = 4, 9, 0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

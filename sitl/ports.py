@@ -1,0 +1,48 @@
+"""Free loopback ports for runs that must not collide: parallel tests, benchmarks, `sitl up`.
+
+A port found free may be taken by someone else before it is bound again; callers that bind
+right away (within milliseconds) are fine on a test machine, and `sitl up` checks its ports
+before it starts anything.
+"""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that the OS just handed out (TCP by default)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_udp_port() -> int:
+    return free_port(socket.SOCK_DGRAM)
+
+
+def free_endpoint() -> str:
+    """A Zenoh endpoint on a free loopback TCP port."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def free_udp_block(n: int, attempts: int = 500) -> int:
+    """A base port with n consecutive free UDP ports on 127.0.0.1 (PX4's 14540+i layout)."""
+    rng = np.random.default_rng()
+    for _ in range(attempts):
+        base = int(rng.integers(20000, 60000 - n))
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise RuntimeError(f"no block of {n} free UDP ports on 127.0.0.1")
