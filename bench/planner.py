@@ -7,7 +7,8 @@ Each mission flies the scenario by receding horizon (replan every T_replan from 
 state of the plan in force, keeping it when a replan is refused) from a start perturbed by a few
 centimetres (seeded), with a fresh planner per mission so that route reuse and solver warm starts
 are measured as flown, not as a best case. Scenarios: configs/paper.toml (2-D, 3 segments) and
-configs/forest3d.toml (3-D, 8 segments). Reported per scenario: median and p99 of the total
+configs/forest3d.toml (3-D, 8 segments); each planner is warmed up first (`Planner.warm_up`, as
+the leader does before take-off). Reported per scenario: median and p99 of the total
 replan latency, the median of each stage, refused replans, and the worst excursion of a control
 point from its tightened cell (negative = inside). The roadmap build (once per scenario and
 process) is reported on its own. The last line of output is one JSON object with at least
@@ -69,6 +70,7 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
         # share the (static) roadmap: what one leader process has after its first replan
         planner.__dict__["roadmap"] = template.roadmap
         planner.__dict__["cost_to_go"] = template.cost_to_go
+        planner.warm_up()  # what the leader does before take-off (OSQP set-ups)
         start = np.asarray(cfg.swarm.start, float) + rng.uniform(-0.05, 0.05, size=cfg.swarm.dim)
         s, r = fly_mission(planner, start)
         stats += s

@@ -491,9 +491,7 @@ class Companion:
 
     def _warm_planner(self) -> None:
         assert self.leader is not None
-        planner = self.leader.planner
-        _ = planner.roadmap
-        _ = planner.cost_to_go
+        self.leader.planner.warm_up()  # roadmap, cost-to-go and OSQP set-ups, before flight
 
     async def _preflight(self) -> None:
         link = self.link

@@ -488,6 +488,18 @@ class Planner:
             self._solvers[faces] = (qp, QpSolver(qp.pattern))
         return self._solvers[faces]
 
+    def warm_up(self) -> None:
+        """Build the roadmap and set OSQP up for the problem shapes replans will most likely
+        have, so that no replan in flight pays for a first set-up (tens of ms in 3-D).
+
+        A leader calls this before take-off; it changes no result."""
+        _ = self.roadmap, self.cost_to_go
+        base = 2 * self.dim + 1  # box faces plus at least one cut
+        most = 2 * self.dim + min(len(self.field.obstacles), 12)
+        for faces in range(base, max(base, most) + 1, 4):
+            qp, solver = self._solver(faces)
+            solver.prepare()
+
     def plan(
         self,
         t0: float,

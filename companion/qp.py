@@ -126,6 +126,19 @@ class QpSolver:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
         return self._run(t0)
 
+    def prepare(self) -> None:
+        """Set OSQP up now (symbolic and numeric factorisation) with placeholder values, so that
+        the first real `solve` is an update like every later one."""
+        if self._solver is None:
+            p = self.pattern
+            diag = (p.p_rows == p.p_cols).astype(np.float64)  # identity P: well posed
+            self._P.data[:] = diag[self._p_order]
+            self._solver = osqp.OSQP()
+            self._solver.setup(
+                self._P, np.zeros(p.n), self._A, np.full(p.m, -INFINITY), np.full(p.m, INFINITY),
+                **self.SETTINGS,
+            )  # fmt: skip
+
     def refine(self) -> QpResult:
         """Re-solve the last problem, warm-started, with 100x tighter tolerances."""
         if self._solver is None:

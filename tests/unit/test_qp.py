@@ -48,3 +48,12 @@ def test_pattern_rejects_lower_triangle_and_duplicates() -> None:
         QpPattern(2, 1, np.array([1]), np.array([0]), np.array([0]), np.array([0]))
     with pytest.raises(ValueError, match="duplicate"):
         QpPattern(2, 1, np.array([0]), np.array([0]), np.array([0, 0]), np.array([1, 1]))
+
+
+def test_prepare_then_solve_equals_a_cold_solve() -> None:
+    lo, hi = np.array([-np.inf, -10, -10]), np.array([1.0, 10, 10])
+    cold = QpSolver(box_qp()).solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
+    warm = QpSolver(box_qp())
+    warm.prepare()
+    res = warm.solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
+    np.testing.assert_allclose(res.x, cold.x, atol=1e-6)
