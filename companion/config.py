@@ -48,12 +48,9 @@ def length(n: int) -> Check:
 
 def opt(default: Any, *checks: Check) -> Any:
     """A field with a default and range checks."""
-    kw: dict[str, Any] = {"metadata": {"checks": checks}}
-    if isinstance(default, list | dict):
-        kw["default_factory"] = lambda: type(default)(default)
-    else:
-        kw["default"] = default
-    return field(**kw)
+    if isinstance(default, list):  # parsed lists become tuples: defaults must match them
+        default = tuple(default)
+    return field(default=default, metadata={"checks": checks})
 
 
 def req(*checks: Check) -> Any:

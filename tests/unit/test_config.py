@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, load, parse, spawn_positions
+from companion.config import ConfigError, load, parse, spawn_positions, to_table
 from companion.errors import CompanionError
 
 PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper.toml"
@@ -121,3 +121,10 @@ def test_cli_bad_config_exits_2(tmp_path: Path) -> None:
         assert out.returncode == 2, out.stderr
         lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "planner.zeta: expected > 1, got -1.0" in lines[0]
+
+
+@pytest.mark.parametrize("name", ["paper.toml", "forest3d.toml", "short.toml"])
+def test_resolved_config_loads_back_identically(name: str) -> None:
+    """What a run folder stores (to_table) parses back to the very same config."""
+    cfg = load(PAPER.parent / name)
+    assert parse(to_table(cfg)) == cfg
