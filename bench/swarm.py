@@ -32,7 +32,6 @@ import argparse
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -51,7 +50,7 @@ from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
 from companion.wire import HEADER, WireError, decode  # noqa: E402
 from sitl.launch import read_series, write_scenario  # noqa: E402
-from sitl.ports import free_port, free_udp_block  # noqa: E402
+from sitl.ports import loopback_overrides  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
 MISS_RATIO_MAX = 0.01
@@ -80,12 +79,8 @@ def scenario(n: int) -> dict[str, Any]:
             {"edges": [*chain, [n, 1]], "leader_access": [1 + (2 * n) // 3]},
         ],
     )
-    table["sitl"].update(
-        mavlink_base_port=free_udp_block(n + 1),
-        mavlink_bind_base_port=0,
-        gcs_port=free_port(socket.SOCK_DGRAM),
-    )
-    table["network"]["router_endpoint"] = f"tcp/127.0.0.1:{free_port()}"
+    for section, values in loopback_overrides(n + 1).items():
+        table[section].update(values)
     return table
 
 

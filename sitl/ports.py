@@ -46,3 +46,16 @@ def free_udp_block(n: int, attempts: int = 500) -> int:
                 s.close()
         return base
     raise RuntimeError(f"no block of {n} free UDP ports on 127.0.0.1")
+
+
+def loopback_overrides(n_vehicles: int) -> dict[str, dict[str, object]]:
+    """Config sections that move a scenario onto free loopback ports: the Zenoh router, the
+    PX4-style MAVLink block (14540+i layout), OS-chosen bind ports and the GCS port."""
+    return {
+        "network": {"router_endpoint": free_endpoint()},
+        "sitl": {
+            "mavlink_base_port": free_udp_block(n_vehicles),
+            "mavlink_bind_base_port": 0,
+            "gcs_port": free_udp_port(),
+        },
+    }

@@ -34,7 +34,7 @@ from companion.topology import Schedule
 from companion.transport import LoopbackNetwork
 from companion.wire import Rules
 from sitl.launch import read_series, write_scenario
-from sitl.ports import free_port, free_udp_block
+from sitl.ports import free_port, loopback_overrides
 
 pytestmark = pytest.mark.integration
 
@@ -48,14 +48,7 @@ def loopback_config(src: Path, **sections: dict[str, object]) -> ScenarioConfig:
     """`src` with ports nobody else uses (parallel test runs do not collide)."""
     cfg = load(src)
     n = cfg.n_followers + 1
-    over: dict[str, dict[str, object]] = {
-        "network": {"router_endpoint": f"tcp/127.0.0.1:{free_port()}"},
-        "sitl": {
-            "mavlink_base_port": free_udp_block(n),
-            "mavlink_bind_base_port": 0,
-            "gcs_port": free_port(socket.SOCK_DGRAM),
-        },
-    }
+    over = loopback_overrides(n)
     for name, values in sections.items():
         over[name] = {**over.get(name, {}), **values}
     return with_overrides(cfg, **over)

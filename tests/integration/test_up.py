@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -40,7 +39,7 @@ from companion.config import ScenarioConfig, load, with_overrides
 from sitl.batch import simulate
 from sitl.launch import write_scenario
 from sitl.metrics import compute_metrics
-from sitl.ports import free_port, free_udp_block
+from sitl.ports import loopback_overrides
 from sitl.runlog import RunLog, read_run
 from sitl.serve import read_truth
 
@@ -65,14 +64,7 @@ def up_config(tmp: Path, src: Path, **sections: dict[str, Any]) -> tuple[Path, S
     """An override file of `src` on free ports (so parallel test runs never collide)."""
     cfg = load(src)
     n = cfg.n_followers + 1
-    over: dict[str, dict[str, Any]] = {
-        "network": {"router_endpoint": f"tcp/127.0.0.1:{free_port()}"},
-        "sitl": {
-            "mavlink_base_port": free_udp_block(n),
-            "mavlink_bind_base_port": 0,
-            "gcs_port": free_port(socket.SOCK_DGRAM),
-        },
-    }
+    over = loopback_overrides(n)
     for name, values in sections.items():
         over[name] = {**over.get(name, {}), **values}
     cfg = with_overrides(cfg, **over)

@@ -17,6 +17,7 @@ import pytest
 
 from companion.config import ScenarioConfig, parse, to_table
 from sitl.runlog import (
+    ARRAY_FIELDS,
     FILES,
     REPLAN_OK,
     Event,
@@ -126,18 +127,7 @@ def synthetic_log(
 
 
 def assert_logs_equal(a: RunLog, b: RunLog) -> None:
-    for key in (
-        "t",
-        "positions",
-        "velocities",
-        "p_r",
-        "d_r",
-        "p_hat",
-        "d_hat",
-        "ref_followers",
-        "ref_hat",
-        "mode",
-    ):
+    for key in ARRAY_FIELDS:
         np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
     assert (a.name, a.dim, a.formation_start_s, a.deadline_misses) == (
         b.name,
@@ -227,21 +217,7 @@ def test_recorder_for_config_uses_the_scenario() -> None:
 
 def test_runlog_validates_shapes_and_time() -> None:
     log = synthetic_log(small_config(), duration_s=0.5)
-    fields = {
-        k: getattr(log, k)
-        for k in (
-            "t",
-            "positions",
-            "velocities",
-            "p_r",
-            "d_r",
-            "p_hat",
-            "d_hat",
-            "ref_followers",
-            "ref_hat",
-            "mode",
-        )
-    }
+    fields = {k: getattr(log, k) for k in ARRAY_FIELDS}
     RunLog("ok", 2, **fields)
     with pytest.raises(ValueError, match="p_hat"):
         RunLog("x", 2, **{**fields, "p_hat": fields["p_hat"][:, :1]})
