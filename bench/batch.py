@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from companion import config
+from companion.cli_common import limit_math_threads
 from companion.estimator import EstimatorGains, consensus_target_from_history, step
 from companion.planner import Planner
 from companion.topology import check_assumption1
@@ -125,6 +126,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="runs per timing (best is kept)")
     args = parser.parse_args()
+    limit_math_threads()  # as the CLIs do: the figures are those of a real process
     results: dict[str, Any] = {}
     results.update(bench_paper(args.repeat))
     results.update(bench_swarm(args.repeat))

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from companion import config
+from companion.cli_common import limit_math_threads
 from companion.errors import PlanningError
 from companion.params import reference_derivatives
 from companion.planner import Planner
@@ -103,6 +104,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--missions", type=int, default=20, help="missions per scenario")
     args = parser.parse_args()
+    limit_math_threads()  # as the CLIs do: the figures are those of a real process
     results: dict[str, Any] = {}
     results.update(bench("paper", ROOT / "configs" / "paper.toml", args.missions))
     results.update(bench("3d", ROOT / "configs" / "forest3d.toml", args.missions))

@@ -31,6 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.cli_common import limit_math_threads  # noqa: E402
 from companion.config import load, with_overrides  # noqa: E402
 from sitl.autopilot import Fleet  # noqa: E402
 from sitl.mavlink_server import DEFAULT_ONBOARD_RATES_HZ, Link, VehicleEndpoint  # noqa: E402
@@ -176,6 +177,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per fleet size")
     ap.add_argument("--quick", action="store_true", help="short runs (CI smoke)")
     args = ap.parse_args()
+    limit_math_threads()  # as the CLIs do: the figures are those of a real process
     seconds = 1.0 if args.quick else args.seconds
     results: dict[str, float] = {}
     for n in (1, 10, 100):

@@ -20,7 +20,13 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from companion.cli_common import add_common_arguments, guarded, load_config, setup_logging
+from companion.cli_common import (
+    add_common_arguments,
+    guarded,
+    limit_math_threads,
+    load_config,
+    setup_logging,
+)
 from companion.errors import ConfigError
 
 _ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
@@ -77,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    limit_math_threads()
     tag = f"uav{args.vehicle}" if args.command == "run" else "companion"
     setup_logging(args.log_level, tag)
 

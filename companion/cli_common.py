@@ -8,6 +8,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from companion.config import ScenarioConfig, load
 from companion.errors import CompanionError, ConfigError
 
@@ -21,6 +23,17 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
         help="logging verbosity (default: INFO)",
     )
+
+
+def limit_math_threads() -> None:
+    """One BLAS/OpenMP thread per process.
+
+    Our matrices are small (a few hundred rows at most) and every process shares its cores with
+    others: the autopilot link and Zenoh on a companion computer, the whole swarm under `sitl
+    up`. OpenBLAS's worker threads spin-wait for each other, so on a loaded 2-core machine a
+    102 x 102 solve took 15 ms instead of 50 us and replans ran 5-10x slower.
+    """
+    threadpool_limits(limits=1)
 
 
 def setup_logging(level: str, tag: str) -> None:

@@ -6,7 +6,13 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from companion.cli_common import add_common_arguments, guarded, load_config, setup_logging
+from companion.cli_common import (
+    add_common_arguments,
+    guarded,
+    limit_math_threads,
+    load_config,
+    setup_logging,
+)
 
 
 def _vehicle_ids(text: str) -> set[int]:
@@ -86,6 +92,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    limit_math_threads()
     setup_logging(args.log_level, "sitl")
 
     def body() -> int:

@@ -6,9 +6,11 @@ import os
 from pathlib import Path
 
 import pytest
+from threadpoolctl import threadpool_limits
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks its dialect at import time
 os.environ.setdefault("MPLBACKEND", "Agg")
+threadpool_limits(limits=1)  # as the CLIs do (companion.cli_common.limit_math_threads)
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "configs" / "paper.toml"
