@@ -8,7 +8,6 @@ simply b - delta.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,38 +105,61 @@ def _closest_pair(
 def _bounding_faces(
     a: NDArray[np.float64], b: NDArray[np.float64], inflation: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The segment's axis-aligned bounding box inflated by `inflation`, as 2*dim half-spaces."""
-    dim = a.shape[0]
-    eye = np.eye(dim)
-    A = np.vstack([eye, -eye])
-    b_ = np.concatenate([np.maximum(a, b) + inflation, -(np.minimum(a, b) - inflation)])
-    return A, b_
+    """Each segment's axis-aligned bounding box inflated by `inflation`, as 2*dim half-spaces:
+    the normals (2 dim, dim), shared, and the right-hand sides (L, 2 dim) of segments (L, dim)."""
+    eye = np.eye(a.shape[1])
+    rhs = np.concatenate([np.maximum(a, b) + inflation, -(np.minimum(a, b) - inflation)], axis=1)
+    return np.vstack([eye, -eye]), rhs
 
 
-def _round_pairs(
-    field: ObstacleField, a: NDArray[np.float64], b: NDArray[np.float64]
-) -> list[tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float, int]]:
-    """Closest pairs between [a, b] and every circle / sphere at once:
-    (distance, point on segment, point on obstacle, centre, radius, axes used)."""
-    out = []
-    ab = b - a
-    for centers, radii, k in (
-        (field.circle_c, field.circle_r, 2),
-        (field.sphere_c, field.sphere_r, 3),
-    ):
-        if not len(radii):
-            continue
-        abk = ab[:k]
-        dk = float(abk @ abk)
-        s = np.zeros(len(radii)) if dk < 1e-18 else np.clip((centers - a[:k]) @ abk / dk, 0.0, 1.0)
-        p = a[None, :] + s[:, None] * ab[None, :]
-        diff = p[:, :k] - centers
-        dist = np.linalg.norm(diff, axis=1)
-        q = p.copy()
-        q[:, :k] = centers + diff / np.maximum(dist, 1e-12)[:, None] * radii[:, None]
-        for i in range(len(radii)):
-            out.append((float(dist[i] - radii[i]), p[i], q[i], centers[i], float(radii[i]), k))
-    return out
+@dataclass(frozen=True, slots=True)
+class _Balls:
+    """Every circle and sphere of a field as arrays, for batched closest pairs and exclusion.
+
+    A circle is a vertical prism in 3-D: only (x, y) count, and a face with a z component never
+    excludes it. Centres are zero-padded to the world's dim.
+    """
+
+    centers: NDArray[np.float64]  # (B, dim)
+    radii: NDArray[np.float64]  # (B,)
+    axes: NDArray[np.bool_]  # (B, dim) the axes that count: (x, y) for circles, all for spheres
+
+    @classmethod
+    def of(cls, field: ObstacleField, dim: int) -> _Balls:
+        n_c, n_s = len(field.circle_r), len(field.sphere_r)
+        centers = np.zeros((n_c + n_s, dim))
+        centers[:n_c, :2] = field.circle_c
+        if n_s:
+            centers[n_c:] = field.sphere_c
+        axes = np.arange(dim)[None, :] < np.concatenate([np.full(n_c, 2), np.full(n_s, 3)])[:, None]
+        return cls(centers, np.concatenate([field.circle_r, field.sphere_r]), axes)
+
+    def closest_pairs(
+        self, a: NDArray[np.float64], b: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """For segments (L, dim) and every ball: distance (L, B), closest point on the segment
+        and closest point on the ball (L, B, dim)."""
+        ab = (b - a)[:, None, :]
+        abk = ab * self.axes  # (L, B, dim)
+        dk = (abk * abk).sum(-1)
+        s = np.clip(((self.centers - a[:, None, :]) * abk).sum(-1) / np.maximum(dk, 1e-18), 0, 1)
+        s = np.where(dk < 1e-18, 0.0, s)
+        p = a[:, None, :] + s[..., None] * ab
+        diff = (p - self.centers) * self.axes
+        dist = np.sqrt((diff * diff).sum(-1))
+        on_ball = self.centers + diff / np.maximum(dist, 1e-12)[..., None] * self.radii[:, None]
+        return dist - self.radii, p, np.where(self.axes, on_ball, p)
+
+    def support(self, normals: NDArray[np.float64]) -> NDArray[np.float64]:
+        """max over each ball of n . x for each face normal (F, dim) -> (F, B); -inf for a prism
+        and a face that is not vertical (the prism reaches past it)."""
+        flat = np.sqrt(normals[:, 0] ** 2 + normals[:, 1] ** 2)[:, None]  # |n_xy|
+        full = np.sqrt((normals * normals).sum(1))[:, None]
+        prism = ~self.axes.all(axis=1)  # (B,)
+        out = normals @ self.centers.T - self.radii * np.where(prism, flat, full)
+        if normals.shape[1] > 2:
+            out = np.where(prism & (np.abs(normals[:, 2:3]) > 1e-12), -np.inf, out)
+        return out
 
 
 def _ball_pair(
@@ -146,11 +168,11 @@ def _ball_pair(
     """Closest points between [a, b] and one ball over the first k axes."""
     ab = b - a
     dk = float(ab[:k] @ ab[:k])
-    s = 0.0 if dk < 1e-18 else float(np.clip((c - a[:k]) @ ab[:k] / dk, 0.0, 1.0))
+    s = 0.0 if dk < 1e-18 else float(np.clip((c[:k] - a[:k]) @ ab[:k] / dk, 0.0, 1.0))
     p = a + s * ab
-    diff = p[:k] - c
+    diff = p[:k] - c[:k]
     q = p.copy()
-    q[:k] = c + diff / max(float(np.linalg.norm(diff)), 1e-12) * r
+    q[:k] = c[:k] + diff / max(float(np.linalg.norm(diff)), 1e-12) * r
     return p, q
 
 
@@ -176,52 +198,81 @@ def segment_polytope(
     them is replaced by the tangent plane for a shorter piece of the segment from points[0] (down
     to that point itself): the cell gives up some of the leg rather than the vehicles on it.
     """
+    return _cells(np.atleast_2d(a), np.atleast_2d(b), field, inflation, keep)[0]
+
+
+def _cells(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    field: ObstacleField,
+    inflation: float,
+    keep: tuple[NDArray[np.float64], float] | None,
+) -> list[Polytope]:
+    """`segment_polytope` for segments (L, dim), `keep` applying to the first: the geometry
+    that does not depend on earlier cuts (closest pairs, the box's exclusions) in one batch."""
+    L, dim = a.shape
     A0, rhs0 = _bounding_faces(a, b, inflation)
     if keep is not None:  # the box is artificial: widen it wherever a ball would not fit
-        rhs0 = np.maximum(rhs0, (np.atleast_2d(keep[0]) @ A0.T).max(axis=0) + keep[1])
+        rhs0[0] = np.maximum(rhs0[0], (np.atleast_2d(keep[0]) @ A0.T).max(axis=0) + keep[1])
+    balls = _Balls.of(field, dim)
+    others = [ob for ob in field.obstacles if not isinstance(ob, Circle | Sphere)]
+    ball_dist, ball_p, ball_q = balls.closest_pairs(a, b)
+    box_gone = np.any(balls.support(A0)[None] >= rhs0[:, :, None], axis=1)  # (L, B)
+    cells = []
+    for i in range(L):
+        other_pairs = [_closest_pair(ob, a[i], b[i]) for ob in others]
+        dists = np.concatenate([ball_dist[i], [np.linalg.norm(q - p) for p, q in other_pairs]])
+        cells.append(
+            _cut(
+                a[i], b[i], A0, rhs0[i], balls, box_gone[i], ball_p[i], ball_q[i], others,
+                other_pairs, np.argsort(dists, kind="stable"), keep if i == 0 else None,
+            )
+        )  # fmt: skip
+    return cells
+
+
+def _cut(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    A0: NDArray[np.float64],
+    rhs0: NDArray[np.float64],
+    balls: _Balls,
+    ball_gone: NDArray[np.bool_],
+    ball_p: NDArray[np.float64],
+    ball_q: NDArray[np.float64],
+    others: list[Obstacle],
+    other_pairs: list[Pair],
+    order: NDArray[np.int64],
+    keep: tuple[NDArray[np.float64], float] | None,
+) -> Polytope:
+    """The greedy cutting of one cell, obstacles in `order` (nearest first; balls are indexed
+    first, then `others`)."""
     dim = len(a)
-    rows = np.zeros((len(A0) + len(field.obstacles), dim))
+    rows = np.zeros((len(A0) + len(order), dim))
     rhss = np.zeros(len(rows))
     rows[: len(A0)], rhss[: len(A0)] = A0, rhs0
     count = len(A0)
-    # (distance, closest pair, exclusion test, pair for another segment) for every obstacle
-    candidates: list[
-        tuple[
-            float,
-            Pair,
-            Callable[[int], bool],
-            Callable[[NDArray[np.float64], NDArray[np.float64]], Pair],
-        ]
-    ] = []
-    for dist, p, q, c, r, k in _round_pairs(field, a, b):
+    ball_gone = ball_gone.copy()
+    n_balls = len(balls.radii)
+    for idx in order:
+        j = int(idx)
+        if j < n_balls:
+            if ball_gone[j]:
+                continue
+            p, q = ball_p[j], ball_q[j]
+            c, r, k = balls.centers[j], float(balls.radii[j]), int(balls.axes[j].sum())
 
-        def excluded(n: int, c: NDArray[np.float64] = c, r: float = r, k: int = k) -> bool:
-            R = rows[:n]
-            support = R[:, :k] @ c - r * np.linalg.norm(R[:, :k], axis=1)
-            if k < dim:  # a circle is a vertical prism: faces with a z component never exclude it
-                support = np.where(np.abs(R[:, 2]) > 1e-12, -np.inf, support)
-            return bool(np.any(support >= rhss[:n]))
+            def pair_for(x: NDArray[np.float64], y: NDArray[np.float64], c=c, r=r, k=k) -> Pair:
+                return _ball_pair(c, r, k, x, y)
+        else:
+            ob = others[j - n_balls]
+            if np.any(min_along(ob, rows[:count]) >= rhss[:count]):
+                continue
+            p, q = other_pairs[j - n_balls]
 
-        def ball(x: NDArray[np.float64], y: NDArray[np.float64], c=c, r=r, k=k) -> Pair:
-            return _ball_pair(c, r, k, x, y)
+            def pair_for(x: NDArray[np.float64], y: NDArray[np.float64], ob=ob) -> Pair:
+                return _closest_pair(ob, x, y)
 
-        candidates.append((dist, (p, q), excluded, ball))
-    for ob in field.obstacles:
-        if isinstance(ob, Circle | Sphere):
-            continue  # done above, in closed form
-        p, q = _closest_pair(ob, a, b)
-
-        def excluded_other(n: int, ob: Obstacle = ob) -> bool:
-            return bool(np.any(min_along(ob, rows[:n]) >= rhss[:n]))
-
-        def other(x: NDArray[np.float64], y: NDArray[np.float64], ob: Obstacle = ob) -> Pair:
-            return _closest_pair(ob, x, y)
-
-        candidates.append((float(np.linalg.norm(q - p)), (p, q), excluded_other, other))
-    candidates.sort(key=lambda c: c[0])
-    for _, (p, q), excluded, pair_for in candidates:
-        if excluded(count):
-            continue
         normal, rhs = _tangent(p, q, a, b)
         if keep is not None:
             pts = np.atleast_2d(keep[0])
@@ -234,6 +285,8 @@ def segment_polytope(
                         break
         rows[count], rhss[count] = normal, rhs
         count += 1
+        if n_balls:
+            ball_gone |= balls.support(normal[None])[0] >= rhs
     return Polytope(rows[:count], rhss[:count])
 
 
@@ -268,13 +321,10 @@ def build_corridor(
     `keep` is passed to the first cell (see `segment_polytope`).
     """
     w = np.asarray(waypoints, float)
-    cells = []
-    for i in range(len(w) - 1):
-        a, b = w[i], w[i + 1]
-        if extension > 0:
-            a, b = _stretched(a, b, field, extension, clearance)
-        cells.append(segment_polytope(a, b, field, inflation, keep if i == 0 else None))
-    return Corridor(tuple(cells))
+    a, b = w[:-1], w[1:]
+    if extension > 0:
+        a, b = _stretched(a, b, field, extension, clearance)
+    return Corridor(tuple(_cells(a, b, field, inflation, keep)))
 
 
 def _stretched(
@@ -284,22 +334,24 @@ def _stretched(
     ext: float,
     clearance: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """[a, b] lengthened by up to `ext` at each end while the added pieces keep `clearance`."""
-    length = float(np.linalg.norm(b - a))
-    if length < 1e-9:
-        return a, b
-    u = (b - a) / length
-    # every candidate (each end, ext halved down to ~2 cm) in one batched clearance query
-    steps = ext * 0.5 ** np.arange(int(np.log2(max(ext, 0.02) / 0.02)) + 1)
-    starts = np.vstack([np.repeat(a[None], len(steps), 0), np.repeat(b[None], len(steps), 0)])
-    signs = np.r_[-np.ones(len(steps)), np.ones(len(steps))]
-    ends = starts + (signs * np.tile(steps, 2))[:, None] * u
-    ok = (field.segment_clearance(starts, ends) >= clearance).reshape(2, len(steps))
-    out = []
-    for side, p in enumerate((a, b)):
-        hit = np.flatnonzero(ok[side])  # the longest extension that keeps clearance
-        out.append(ends[side * len(steps) + hit[0]] if hit.size else p)
-    return out[0], out[1]
+    """Segments [a, b] (L, dim) lengthened by up to `ext` at each end while the added pieces keep
+    `clearance`: every candidate (each segment and end, ext halved down to ~2 cm) in one batched
+    clearance query."""
+    length = np.linalg.norm(b - a, axis=1)
+    u = (b - a) / np.maximum(length, 1e-9)[:, None]
+    steps = ext * 0.5 ** np.arange(int(np.log2(max(ext, 0.02) / 0.02)) + 1)  # longest first
+    starts = np.stack([a, b], axis=1)  # (L, 2 ends, dim)
+    signs = np.array([-1.0, 1.0])[None, :, None, None]  # a moves back, b moves on
+    ends = starts[:, :, None, :] + signs * steps[None, None, :, None] * u[:, None, None, :]
+    flat = np.broadcast_to(starts[:, :, None, :], ends.shape).reshape(-1, a.shape[1])
+    ok = (field.segment_clearance(flat, ends.reshape(-1, a.shape[1])) >= clearance).reshape(
+        ends.shape[:3]
+    )
+    ok &= (length >= 1e-9)[:, None, None]
+    first = np.argmax(ok, axis=2)  # the longest extension that keeps clearance, per end
+    pick = np.take_along_axis(ends, first[:, :, None, None], axis=2)[:, :, 0, :]
+    out = np.where(ok.any(axis=2)[:, :, None], pick, starts)
+    return out[:, 0], out[:, 1]
 
 
 def polytopes_intersect(p: Polytope, q: Polytope) -> bool:

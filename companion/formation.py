@@ -232,9 +232,16 @@ class PolynomialSizeTransition:
         return float(out) if np.ndim(out) == 0 else out
 
     def derivatives(self, t: float, max_order: int = MAX_ORDER) -> NDArray[np.float64]:
-        """(max_order + 1,): d, d', ..., d^(max_order) at t."""
+        """(max_order + 1,): d, d', ..., d^(max_order) at t (as `eval`, all orders at once)."""
         _check_max_order(max_order)
-        return np.array([self.eval(float(t), r) for r in range(max_order + 1)])
+        t = float(t)
+        u = min(max((t - self.t_start) / self.duration, 0.0), 1.0)
+        powers = u ** np.arange(POLY_DEGREE + 1)
+        out = (self._w[: max_order + 1] @ self.coefficients) @ powers
+        out /= self.duration ** np.arange(max_order + 1)
+        if t > self.t_end:
+            out[1:] = 0.0
+        return out
 
     def continued(self, t: float, d_target: float, duration: float) -> PolynomialSizeTransition:
         """Next transition from this one's state at time t toward d_target: C^4 at t."""

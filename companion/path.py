@@ -275,23 +275,32 @@ def optimize_waypoints(
     def residuals(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return ws * (L2 @ x + const), wc * np.maximum(0.0, safe_distance - field.clearance(x))
 
-    def cost(x: NDArray[np.float64]) -> float:
-        r_s, r_c = residuals(x)
+    def cost(r_s: NDArray[np.float64], r_c: NDArray[np.float64]) -> float:
         return float(np.sum(r_s**2) + np.sum(r_c**2))
 
     x = w[1:-1].copy()
-    f_x, mu = cost(x), 1e-3
+    r_s, r_c = residuals(x)
+    f_x, mu = cost(r_s, r_c), 1e-3
     smooth_normal = np.kron(ws**2 * (L2.T @ L2), np.eye(dim))
+    diag = np.arange(n_inner * dim)
+    blocks = (diag // dim * dim)[:, None] + np.arange(dim)[None, :]  # block-diagonal columns
+    linearised = False
     for _ in range(iterations):
-        r_s, r_c = residuals(x)
-        # d r_c / d x = -wc grad(clearance) where the barrier is active: one row per waypoint
-        Jc = -wc * clearance_gradient(field, x) * (r_c > 0)[:, None]
-        JtJ = smooth_normal + _block_diag(np.einsum("ik,il->ikl", Jc, Jc))
-        Jtr = ws * (L2.T @ r_s).ravel() + (Jc * r_c[:, None]).ravel()
-        step = np.linalg.solve(JtJ + mu * np.eye(len(Jtr)), -Jtr).reshape(n_inner, dim)
-        f_new = cost(x + step)
+        if not linearised:  # only after a move: a rejected step changes mu, not the model
+            # d r_c / d x = -wc grad(clearance) where the barrier is active: one row per waypoint
+            Jc = -wc * clearance_gradient(field, x) * (r_c > 0)[:, None]
+            JtJ = smooth_normal.copy()
+            JtJ[diag[:, None], blocks] += np.einsum("ik,il->ikl", Jc, Jc).reshape(-1, dim)
+            Jtr = ws * (L2.T @ r_s).ravel() + (Jc * r_c[:, None]).ravel()
+            linearised = True
+        damped = JtJ.copy()
+        damped[diag, diag] += mu
+        step = np.linalg.solve(damped, -Jtr).reshape(n_inner, dim)
+        r_s_new, r_c_new = residuals(x + step)
+        f_new = cost(r_s_new, r_c_new)
         if f_new < f_x:  # Levenberg-Marquardt: accept and trust the model more
             x, f_x, mu = x + step, f_new, mu / 3.0
+            r_s, r_c, linearised = r_s_new, r_c_new, False
             if np.max(np.abs(step)) < 1e-4:  # 0.1 mm: waypoints need no more
                 break
         else:
@@ -305,15 +314,6 @@ def optimize_waypoints(
         if np.all(field.segment_clearance(candidate[:-1], candidate[1:]) >= need):
             return candidate
     return w
-
-
-def _block_diag(blocks: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(n, k, k) blocks -> (n k, n k) block-diagonal matrix."""
-    n, k, _ = blocks.shape
-    out = np.zeros((n * k, n * k))
-    for i in range(n):
-        out[i * k : (i + 1) * k, i * k : (i + 1) * k] = blocks[i]
-    return out
 
 
 def truncate(path: NDArray[np.float64], length: float) -> NDArray[np.float64]:

@@ -103,6 +103,10 @@ class TrajectoryQp:
     iterations). Constraint blocks, in row order: boundary (start p, v, a; goal p, v, a), C3
     joints, corridor (cell m, face r, control point j), shrink samples (m, s), velocity /
     acceleration / jerk hodographs, d bounds.
+
+    The solver sees delta_m / `delta_scale`, which gives its column (one entry per corridor row
+    of the cell) unit norm: unscaled, that dense column slowed ADMM (median iterations on the
+    benchmark's replans 425 -> 300 in 3-D, p90 787 -> 475 on the paper scenario).
     """
 
     SIZE_SAMPLES = 3  # zeta d_k, d_r at the segment start, d_r at the segment end
@@ -113,6 +117,7 @@ class TrajectoryQp:
         self.n_p = M * (n + 1) * D
         self.d_index = self.n_p
         self.delta_index = self.n_p + 1 + np.arange(M)
+        self.delta_scale = 1.0 / np.sqrt(R * (n + 1))
         pid = np.arange(self.n_p).reshape(M, n + 1, D)
         rows: list[NDArray[np.int64]] = []
         cols: list[NDArray[np.int64]] = []
@@ -199,6 +204,12 @@ class TrajectoryQp:
             a_cols=np.concatenate(cols).astype(np.int64),
         )
         self._unit_d = {r: derivative_matrix(n, r, 1.0) for r in range(4)}
+        # Equality rows come in groups of D consecutive rows, one per axis (see above): the
+        # axis-0 rows, their entries in pattern order and the control points they touch.
+        a_rows, a_cols = self.pattern.a_rows, self.pattern.a_cols
+        entries0 = np.flatnonzero((a_rows < self.n_eq) & (a_rows % D == 0))
+        assert np.all(a_cols[entries0] % D == 0), "equality row groups are not axis-major"
+        self._eq_axis0 = (np.arange(0, self.n_eq, D), entries0, a_cols[entries0] // D)
         # Value templates of the equality rows, in row order, with the power of the duration
         # each entry is divided by (derivative order r: 1 / T^r).
         unit = self._unit_d
@@ -221,18 +232,20 @@ class TrajectoryQp:
         ADMM meets the equalities (start state, goal at rest, C3 joints) only to its tolerance;
         one small projection makes them hold to rounding, so the plan is C3 and starts exactly
         where the last one was. The move is sub-millimetre; the corridor check runs after it.
+        Every equality row constrains one axis, with the same coefficients on every axis, so
+        the projection is one small system (rows per axis) solved for all axes at once.
         """
-        pat = self.pattern
-        sel = pat.a_rows < self.n_eq
-        E = np.zeros((self.n_eq, self.n_p))
-        E[pat.a_rows[sel], pat.a_cols[sel]] = a_values[sel]
-        p = x[: self.n_p]
-        fix = E.T @ np.linalg.solve(E @ E.T, E @ p - target)
+        D, rows0, entries0, points0 = self.dim, *self._eq_axis0
+        E = np.zeros((len(rows0), self.n_p // D))
+        E[np.searchsorted(rows0, self.pattern.a_rows[entries0]), points0] = a_values[entries0]
+        P = x[: self.n_p].reshape(-1, D)  # (points, axes)
+        T = target[rows0[:, None] + np.arange(D)[None, :]]  # axis k's rows follow axis 0's
+        fix = E.T @ np.linalg.solve(E @ E.T, E @ P - T)
         out = x.copy()
-        out[: self.n_p] = p - fix
+        out[: self.n_p] = (P - fix).ravel()
         return out
 
-    def _start_points(self, start: NDArray[np.float64], T0: float) -> NDArray[np.float64]:
+    def start_points(self, start: NDArray[np.float64], T0: float) -> NDArray[np.float64]:
         """P_0, P_1, P_2 of segment 0 implied by the start p, v, a (Bezier endpoint derivatives)."""
         n = self.n
         p0, v0, a0 = start
@@ -274,17 +287,18 @@ class TrajectoryQp:
         lo, hi = eq, eq
         corr = np.empty((M, R, n + 1, D + 1))
         corr[..., :D] = A[:, :, None, :]
-        corr[..., D] = np.where(b < INFINITY / 2, 1.0, 0.0)[:, :, None]  # padding rows: 0 <= inf
+        # padding rows: 0 <= inf
+        corr[..., D] = np.where(b < INFINITY / 2, self.delta_scale, 0.0)[:, :, None]
         parts.append(corr.ravel())
         corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))
-        shrink = np.stack([size_beta, -np.ones((M, S))], axis=-1)
+        shrink = np.stack([size_beta, np.full((M, S), -self.delta_scale)], axis=-1)
         parts.append(shrink.ravel())
         lo_arr = [lo, np.full(corr_u.size + M * S, -INFINITY)]
         hi_arr = [hi, corr_u.ravel(), -size_alpha.ravel()]
         # The start state fixes P_0..P_2 of segment 0, hence its first hodograph points; where
         # those already exceed a limit (a conservative bound: the inherited state itself is
         # within limits), the bound is widened to them, or no plan could ever continue it.
-        head = self._start_points(start, T[0])  # (3, dim)
+        head = self.start_points(start, T[0])  # (3, dim)
         for (order, _row, cnt), lim in zip(self.hodo_blocks, limits):
             unit = self._unit_d[order]  # (n+1-order, n+1); row i non-zero on i..i+order
             band = np.stack([unit[i, i : i + order + 1] for i in range(cnt)])  # (cnt, order+1)
@@ -565,6 +579,9 @@ class Planner:
             alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)
             beta = np.stack([np.full(pc.segments, pc.zeta), beta_e[:-1], beta_e[1:]], axis=1)
             alpha = alpha + pc.margin_m
+            if why := self._fixed_points_misfit(qp, start, legs[-1], durations, A, b, alpha, beta):
+                last_error = PlanningError(why)  # no QP needed to know it is infeasible
+                continue
             # The QP works relative to the start point: small coordinates keep OSQP's relative
             # tolerances meaningful wherever the swarm is.
             origin = start[0]
@@ -639,6 +656,35 @@ class Planner:
         P = x[: qp.n_p].reshape(self.layout.control_points_shape) + origin
         d_k = float(np.clip(x[qp.d_index], f.d_min_m, f.d_nom_m))
         return P, d_k, self._excursion(P, A, b, alpha, beta, d_k)
+
+    def _fixed_points_misfit(
+        self,
+        qp: TrajectoryQp,
+        start: NDArray[np.float64],
+        goal: NDArray[np.float64],
+        durations: NDArray[np.float64],
+        A: NDArray[np.float64],
+        b: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+    ) -> str | None:
+        """Why no plan can pass the excursion check, judged from the control points that the
+        equalities fix (P_0..P_2 of the first segment by the start state, the last three at the
+        local goal), or None.
+
+        Those points must fit their cells shrunk by at least the smallest possible shrink (every
+        size sample at d_min; beta >= 0). An attempt that fails this is skipped: OSQP would need
+        hundreds of iterations to prove the same infeasibility.
+        """
+        least = (alpha + beta * self.cfg.formation.d_min_m).max(axis=1) - self.cfg.planner.margin_m
+        real = b < INFINITY / 2
+        for m, points in ((0, qp.start_points(start, float(durations[0]))), (-1, goal[None])):
+            over = points @ A[m].T - (b[m] - least[m])
+            worst = float(np.max(np.where(real[m], over, -np.inf)))
+            if worst > MAX_EXCURSION_M:
+                which = "start state" if m == 0 else "local goal"
+                return f"the {which} leaves its tightened cell by {worst:.3f} m before any solve"
+        return None
 
     @staticmethod
     def _padded(corridor: Corridor, faces: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

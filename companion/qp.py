@@ -78,7 +78,7 @@ class QpSolver:
     """OSQP set up once for a pattern; `solve` pushes new values and warm-starts.
 
     The corridor constraints are safety constraints: with OSQP's defaults (1e-3) a solution may
-    leave a tightened polytope by centimetres. Tolerances here are 2e-4 with polishing, callers
+    leave a tightened polytope by centimetres. Tolerances here are 2e-4, callers
     add an explicit margin of a few millimetres and verify every result; when a result misses,
     `refine` continues from it with 100x tighter tolerances instead of starting over.
     """
@@ -86,8 +86,9 @@ class QpSolver:
     SETTINGS = dict(
         eps_abs=2e-4,
         eps_rel=2e-4,
-        polishing=True,
-        polish_refine_iter=5,
+        # OSQP's polish (an active-set solve after ADMM) failed on 239 of 250 benchmark replans
+        # (degenerate active sets: pinned control points on cell faces) and cost 0.06-0.16 ms.
+        polishing=False,
         max_iter=8000,  # a replan that needs more is better retried than waited for
         verbose=False,
         warm_starting=True,

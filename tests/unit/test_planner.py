@@ -7,7 +7,7 @@ import pytest
 
 from companion.config import ScenarioConfig, parse, to_table
 from companion.errors import PlanningError
-from companion.planner import Planner
+from companion.planner import Planner, TrajectoryQp
 from tests.plan_checks import check_plan, fly
 
 
@@ -65,3 +65,27 @@ def test_bad_start_state_is_refused(paper_planner) -> None:
         paper_planner.plan(0.0, np.full((3, 2), np.nan), None, 0)
     with pytest.raises(PlanningError, match="inside an obstacle"):
         paper_planner.plan(0.0, np.array([[3.5, 0.0], [0, 0], [0, 0]]), None, 0)
+
+
+@pytest.mark.parametrize(("segments", "degree", "dim"), [(3, 5, 2), (8, 5, 3), (1, 7, 3)])
+def test_exact_equalities_is_the_least_norm_projection(segments, degree, dim) -> None:
+    """The per-axis projection equals the dense least-norm projection onto E x = target."""
+    rng = np.random.default_rng(segments)
+    qp = TrajectoryQp(segments, degree, dim, faces=8)
+    pat = qp.pattern
+    values = qp.values(
+        rng.uniform(0.3, 2.0, segments), rng.normal(size=(3, dim)), rng.normal(size=dim),
+        rng.normal(size=(segments, 8, dim)), rng.uniform(1, 2, (segments, 8)),
+        rng.uniform(0, 1, (segments, 3)), rng.uniform(0, 1, (segments, 3)), (1.0, 2.0, 3.0),
+        (0.45, 1.0), 1.0, 1.0, 10.0, True,
+    )  # fmt: skip
+    a_values, target = values[2], values[3][: qp.n_eq]
+    x = rng.normal(size=pat.n)
+    eq = pat.a_rows < qp.n_eq
+    E = np.zeros((qp.n_eq, qp.n_p))
+    E[pat.a_rows[eq], pat.a_cols[eq]] = a_values[eq]
+    dense = x.copy()
+    dense[: qp.n_p] -= E.T @ np.linalg.solve(E @ E.T, E @ x[: qp.n_p] - target)
+    out = qp.exact_equalities(x, a_values, target)
+    np.testing.assert_allclose(out, dense, atol=1e-9)
+    np.testing.assert_allclose(E @ out[: qp.n_p], target, atol=1e-9)

@@ -18,17 +18,20 @@ def box_qp() -> QpPattern:
     )  # fmt: skip
 
 
+TOL = 2 * QpSolver.SETTINGS["eps_abs"]  # what ADMM promises (no polishing)
+
+
 def test_solution_and_warm_updates() -> None:
     solver = QpSolver(box_qp())
     lo, hi = np.array([-np.inf, -10, -10]), np.array([1.0, 10, 10])
     res = solver.solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
-    np.testing.assert_allclose(res.x, [0.5, 0.5], atol=1e-6)  # projection onto x0 + x1 <= 1
+    np.testing.assert_allclose(res.x, [0.5, 0.5], atol=TOL)  # projection onto x0 + x1 <= 1
     res = solver.solve(np.ones(2), -np.array([0.2, -0.3]), np.ones(4), lo, hi)
-    np.testing.assert_allclose(res.x, [0.2, -0.3], atol=1e-4)  # inactive: ADMM tolerance
+    np.testing.assert_allclose(res.x, [0.2, -0.3], atol=TOL)  # inactive
     res = solver.solve(
         np.array([2.0, 2.0]), -np.array([2.0, 0.0]), np.array([1.0, 0, 1, 1]), lo, hi
     )
-    np.testing.assert_allclose(res.x, [1.0, 0.0], atol=1e-6)  # value update incl. a zero entry
+    np.testing.assert_allclose(res.x, [1.0, 0.0], atol=TOL)  # value update incl. a zero entry
 
 
 def test_infeasible_raises_planning_error() -> None:
@@ -56,4 +59,4 @@ def test_prepare_then_solve_equals_a_cold_solve() -> None:
     warm = QpSolver(box_qp())
     warm.prepare()
     res = warm.solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
-    np.testing.assert_allclose(res.x, cold.x, atol=1e-6)
+    np.testing.assert_allclose(res.x, cold.x, atol=TOL)
