@@ -433,9 +433,10 @@ def _segment_ball_clearance(
 
 def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDArray[np.float64]:
     """d clearance / d point for each point, (K, dim): the unit vector away from the nearest
-    obstacle — closed form when that is a round shape, central differences otherwise."""
+    obstacle — closed form for circles, spheres and the ground, central differences when the
+    field holds any other shape."""
     p = np.atleast_2d(np.asarray(points, dtype=np.float64))
-    if field.others or (len(field.circle_r) and len(field.sphere_r)):
+    if field.others or field.boxes:
         h = 1e-6
         grad = np.empty_like(p)
         for k in range(p.shape[1]):
@@ -443,14 +444,27 @@ def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDA
             e[k] = h
             grad[:, k] = (field.clearance(p + e) - field.clearance(p - e)) / (2 * h)
         return grad
-    centers, k = (field.circle_c, 2) if len(field.circle_r) else (field.sphere_c, 3)
-    grad = np.zeros_like(p)
-    if len(centers) == 0:
-        return grad
-    diff = p[:, None, :k] - centers[None]  # (K, B, k)
-    dist = np.sqrt((diff**2).sum(-1))
-    radii = field.circle_r if k == 2 else field.sphere_r
-    near = np.argmin(dist - radii, axis=1)
     rows = np.arange(len(p))
-    grad[:, :k] = diff[rows, near] / np.maximum(dist[rows, near], 1e-12)[:, None]
+    best = np.full(len(p), np.inf)
+    grad = np.zeros_like(p)
+    for centers, radii, k in (
+        (field.circle_c, field.circle_r, 2),
+        (field.sphere_c, field.sphere_r, 3),
+    ):
+        if not len(radii):
+            continue
+        diff = p[:, None, :k] - centers[None]  # (K, B, k)
+        dist = np.sqrt((diff**2).sum(-1))
+        near = np.argmin(dist - radii, axis=1)
+        d = dist[rows, near] - radii[near]
+        closer = d < best
+        grad[closer] = 0.0
+        grad[closer, :k] = (
+            diff[rows, near][closer] / np.maximum(dist[rows, near][closer], 1e-12)[:, None]
+        )
+        best = np.where(closer, d, best)
+    if len(field.ground):  # clearance z_top - z: the gradient points up (NED: -z)
+        closer = field.ground.min() - p[:, 2] < best
+        grad[closer] = 0.0
+        grad[closer, 2] = -1.0
     return grad

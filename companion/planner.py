@@ -204,6 +204,11 @@ class TrajectoryQp:
             a_cols=np.concatenate(cols).astype(np.int64),
         )
         self._unit_d = {r: derivative_matrix(n, r, 1.0) for r in range(4)}
+        # hodograph control point i of order r: its non-zero band of unit[r] (on P_i..P_{i+r})
+        self._bands = [
+            np.stack([self._unit_d[r][i, i : i + r + 1] for i in range(cnt)])
+            for r, _row, cnt in self.hodo_blocks
+        ]
         # Equality rows come in groups of D consecutive rows, one per axis (see above): the
         # axis-0 rows, their entries in pattern order and the control points they touch.
         a_rows, a_cols = self.pattern.a_rows, self.pattern.a_cols
@@ -299,9 +304,7 @@ class TrajectoryQp:
         # those already exceed a limit (a conservative bound: the inherited state itself is
         # within limits), the bound is widened to them, or no plan could ever continue it.
         head = self.start_points(start, T[0])  # (3, dim)
-        for (order, _row, cnt), lim in zip(self.hodo_blocks, limits):
-            unit = self._unit_d[order]  # (n+1-order, n+1); row i non-zero on i..i+order
-            band = np.stack([unit[i, i : i + order + 1] for i in range(cnt)])  # (cnt, order+1)
+        for (order, _row, cnt), band, lim in zip(self.hodo_blocks, self._bands, limits):
             vals = band[None, :, None, :] / (T[:, None, None, None] ** order)  # (M, cnt, 1, r+1)
             parts.append(np.broadcast_to(vals, (M, cnt, D, order + 1)).ravel())
             bound = np.full((M, cnt, D), lim)

@@ -9,6 +9,7 @@ from companion.obstacles import (
     Box,
     Circle,
     Cylinder,
+    Ground,
     ObstacleField,
     Sphere,
     clearance_gradient,
@@ -103,3 +104,23 @@ def test_clearance_gradient_matches_finite_differences() -> None:
     fd = np.stack([(field.clearance(pts + h * e) - field.clearance(pts - h * e)) / (2 * h)
                    for e in np.eye(2)], axis=1)  # fmt: skip
     np.testing.assert_allclose(clearance_gradient(field, pts), fd, atol=1e-5)
+
+
+def test_clearance_gradient_in_3d_mixes_prisms_spheres_and_ground() -> None:
+    field = ObstacleField.of(
+        (Circle(np.array([1.0, 0.0]), 0.5), Sphere(np.array([3.0, 1.0, -2.0]), 0.6), Ground(-0.4))
+    )
+    pts = RNG.uniform([-1, -2, -4], [5, 3, -0.5], size=(400, 3))
+    h = 1e-6
+    fd = np.stack([(field.clearance(pts + h * e) - field.clearance(pts - h * e)) / (2 * h)
+                   for e in np.eye(3)], axis=1)  # fmt: skip
+    # away from the surfaces where two obstacles are equally near (the gradient jumps there)
+    d = np.stack([
+        np.linalg.norm(pts[:, :2] - [1.0, 0.0], axis=1) - 0.5,
+        np.linalg.norm(pts - [3.0, 1.0, -2.0], axis=1) - 0.6,
+        -0.4 - pts[:, 2],
+    ])  # fmt: skip
+    d.sort(axis=0)
+    clear = d[1] - d[0] > 1e-3
+    assert clear.sum() > 300
+    np.testing.assert_allclose(clearance_gradient(field, pts)[clear], fd[clear], atol=1e-5)
