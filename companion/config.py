@@ -127,7 +127,8 @@ class PlannerConfig:
     smooth_weight: float = opt(1.0, positive)  # lambda_s in (12)
     clearance_weight: float = opt(1.0, non_negative)  # lambda_c in (12)
     safe_distance_m: float = opt(0.6, positive)  # barrier Psi starts below this clearance
-    margin_m: float = opt(0.002, non_negative)  # extra tightening absorbing solver tolerance
+    # extra tightening that absorbs the QP tolerance (OSQP at 1e-3 leaves cells by <= ~9 mm)
+    margin_m: float = opt(0.01, non_negative)
     max_retries: int = opt(3, in_range(0, 10))  # infeasible: lengthen durations this many times
 
 

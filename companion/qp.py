@@ -77,15 +77,18 @@ class QpResult:
 class QpSolver:
     """OSQP set up once for a pattern; `solve` pushes new values and warm-starts.
 
-    The corridor constraints are safety constraints: with OSQP's defaults (1e-3) a solution may
-    leave a tightened polytope by centimetres. Tolerances here are 2e-4, callers
-    add an explicit margin of a few millimetres and verify every result; when a result misses,
-    `refine` continues from it with 100x tighter tolerances instead of starting over.
+    The corridor constraints are safety constraints, and OSQP meets a row only to
+    eps_abs + eps_rel * |A x| (metres here): millimetres at 1e-3 over a horizon of several metres,
+    centimetres at its default. Tolerances here are 1e-3;
+    the planner tightens every cell by an explicit margin (`planner.margin_m`, 1 cm) and measures
+    every result, and when one still misses, `refine` continues from it with 100x tighter
+    tolerances instead of starting over. (Against 2e-4 with a 2 mm margin this cut the
+    benchmark's median ADMM iterations 250 -> 200 on the paper scenario and 262 -> 175 in 3-D.)
     """
 
     SETTINGS = dict(
-        eps_abs=2e-4,
-        eps_rel=2e-4,
+        eps_abs=1e-3,
+        eps_rel=1e-3,
         # OSQP's polish (an active-set solve after ADMM) failed on 239 of 250 benchmark replans
         # (degenerate active sets: pinned control points on cell faces) and cost 0.06-0.16 ms.
         polishing=False,

@@ -39,16 +39,18 @@ def gap_config(paper_config: ScenarioConfig, gap_m: float) -> ScenarioConfig:
     return parse(table)
 
 
-@pytest.mark.parametrize("gap_m", [1.6, 1.0])
+# 1.02 m: d_min fits, with zeta d_min + margin = 0.505 m on each side (0.5 mm to spare)
+@pytest.mark.parametrize("gap_m", [1.6, 1.02])
 def test_a_gap_shrinks_the_formation(paper_config, gap_m: float) -> None:
     cfg = gap_config(paper_config, gap_m)
     planner = Planner(cfg)
     plan = planner.plan(0.0, np.zeros((3, 2)), None, 0)
     check_plan(planner, plan, np.zeros((3, 2)))
-    zeta, d_min = cfg.planner.zeta, cfg.formation.d_min_m
-    # the cell through the gap is at most the gap wide: d_k <= (gap / 2) / zeta
-    assert plan.d_k <= gap_m / 2 / zeta + 1e-6
-    if gap_m / 2 / zeta < d_min + 0.01:
+    zeta, d_min, margin = cfg.planner.zeta, cfg.formation.d_min_m, cfg.planner.margin_m
+    # the cell through the gap is at most the gap wide: zeta d_k + margin <= gap / 2
+    d_fit = (gap_m / 2 - margin) / zeta
+    assert plan.d_k <= d_fit + 1e-6
+    if d_fit < d_min + 0.01:
         assert plan.d_k == pytest.approx(d_min, abs=5e-3)
     else:
         assert d_min + 0.1 < plan.d_k < cfg.formation.d_nom_m
