@@ -105,6 +105,7 @@ class QpSolver:
         self._P = _csc(pattern.p_rows, pattern.p_cols, self._p_order, (pattern.n, pattern.n))
         self._A = _csc(pattern.a_rows, pattern.a_cols, self._a_order, (pattern.m, pattern.n))
         self._solver: osqp.OSQP | None = None
+        self._last_x: NDArray[np.float64] | None = None
 
     def solve(
         self,
@@ -128,7 +129,14 @@ class QpSolver:
             self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
         else:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
-        return self._run(t0)
+            if self._last_x is not None:
+                # Warm-start the primal only: the last problem's duals priced other cells'
+                # faces, and starting from them left the iteration tail twice as long (3-D
+                # benchmark p99 1095 -> 633 iterations, the median 175 -> 200).
+                self._solver.warm_start(x=self._last_x, y=np.zeros(self.pattern.m))
+        result = self._run(t0)
+        self._last_x = result.x
+        return result
 
     def prepare(self) -> None:
         """Set OSQP up now (symbolic and numeric factorisation) with placeholder values, so that
