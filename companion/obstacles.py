@@ -308,6 +308,11 @@ class ObstacleField:
     boxes: tuple[_StackedBoxes, ...]  # planar (2-axis) and 3-axis boxes
     ground: NDArray[np.float64]  # (G,) z_top of Ground half-spaces
     others: tuple[Obstacle, ...]
+    # circles and spheres together, for one closed-form pass: centres zero-padded to D axes
+    # (2, or 3 with any sphere) and the axes that count (a circle is a vertical prism: x, y)
+    ball_c: NDArray[np.float64]  # (C + S, D)
+    ball_r: NDArray[np.float64]  # (C + S,)
+    ball_axes: NDArray[np.bool_]  # (C + S, D)
 
     @classmethod
     def of(cls, obstacles: tuple[Obstacle, ...]) -> ObstacleField:
@@ -320,27 +325,38 @@ class ObstacleField:
             if (group := [b for b in boxes if b.lo.shape[0] == k])
         )
         others = tuple(o for o in obstacles if not isinstance(o, Circle | Sphere | Box | Ground))
+        circle_c = np.array([o.center for o in circles]).reshape(-1, 2)
+        sphere_c = np.array([o.center for o in spheres]).reshape(-1, 3)
+        axes = 3 if spheres else 2
+        ball_c = np.zeros((len(circles) + len(spheres), axes))
+        ball_c[: len(circles), :2] = circle_c
+        if spheres:
+            ball_c[len(circles) :] = sphere_c
+        ball_axes = (
+            np.arange(axes)[None, :] < np.array([2] * len(circles) + [3] * len(spheres))[:, None]
+        )
         return cls(
             obstacles,
-            np.array([o.center for o in circles]).reshape(-1, 2),
+            circle_c,
             np.array([o.radius for o in circles]),
-            np.array([o.center for o in spheres]).reshape(-1, 3),
+            sphere_c,
             np.array([o.radius for o in spheres]),
             stacks,
             np.array([o.z_top for o in obstacles if isinstance(o, Ground)]),
             others,
+            ball_c,
+            np.array([o.radius for o in circles] + [o.radius for o in spheres]),
+            ball_axes.reshape(-1, axes),
         )
 
     def clearance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
         """Signed distance of each point to the nearest obstacle, (K,); +inf with none."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
         out = np.full(len(p), np.inf)
-        if len(self.circle_r):
-            d = np.sqrt(((p[:, None, :2] - self.circle_c[None]) ** 2).sum(-1)) - self.circle_r
-            out = np.minimum(out, d.min(axis=1))
-        if len(self.sphere_r):
-            d = np.sqrt(((p[:, None, :3] - self.sphere_c[None]) ** 2).sum(-1)) - self.sphere_r
-            out = np.minimum(out, d.min(axis=1))
+        if len(self.ball_r):
+            k = self.ball_c.shape[1]
+            diff = (p[:, None, :k] - self.ball_c) * self.ball_axes  # (K, B, k)
+            out = (np.sqrt((diff * diff).sum(-1)) - self.ball_r).min(axis=1)
         for stack in self.boxes:
             out = np.minimum(out, stack.sdf(p).min(axis=1))
         if len(self.ground):
@@ -357,12 +373,11 @@ class ObstacleField:
         obstacles when the caller only compares against thresholds up to `cap`)."""
         a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
         out = np.full(len(a), np.inf)
-        for centers, radii, k in (
-            (self.circle_c, self.circle_r, 2),
-            (self.sphere_c, self.sphere_r, 3),
-        ):
-            if len(radii):
-                out = np.minimum(out, _segment_ball_clearance(a[:, :k], b[:, :k], centers, radii))
+        if len(self.ball_r):
+            k = self.ball_c.shape[1]
+            out = _segment_ball_clearance(
+                a[:, :k], b[:, :k], self.ball_c, self.ball_r, self.ball_axes
+            )
         # 1-Lipschitz: clearance >= sdf(mid) - half length; only segments where that bound
         # falls below `cap` need the exact minimum (callers compare against thresholds <= cap)
         if len(self.ground):  # linear along the segment: the lower end decides
@@ -421,14 +436,16 @@ def _segment_ball_clearance(
     b: NDArray[np.float64],
     centers: NDArray[np.float64],
     radii: NDArray[np.float64],
+    axes: NDArray[np.bool_],
 ) -> NDArray[np.float64]:
-    """Exact min over each segment of the distance to the balls' surfaces, (K,)."""
-    ab = (b - a)[:, None, :]  # (K, 1, k)
-    ac = centers[None, :, :] - a[:, None, :]  # (K, B, k)
-    denom = np.maximum((ab**2).sum(-1), 1e-18)
+    """Exact min over each segment of the distance to the balls' surfaces, (K,), each ball
+    measured over its own `axes` (B, k)."""
+    ab = (b - a)[:, None, :] * axes  # (K, B, k)
+    ac = (centers[None, :, :] - a[:, None, :]) * axes
+    denom = np.maximum((ab * ab).sum(-1), 1e-18)
     s = np.clip((ac * ab).sum(-1) / denom, 0.0, 1.0)  # (K, B)
     closest = s[..., None] * ab - ac
-    return (np.sqrt((closest**2).sum(-1)) - radii[None, :]).min(axis=1)
+    return (np.sqrt((closest * closest).sum(-1)) - radii[None, :]).min(axis=1)
 
 
 def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -447,22 +464,13 @@ def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDA
     rows = np.arange(len(p))
     best = np.full(len(p), np.inf)
     grad = np.zeros_like(p)
-    for centers, radii, k in (
-        (field.circle_c, field.circle_r, 2),
-        (field.sphere_c, field.sphere_r, 3),
-    ):
-        if not len(radii):
-            continue
-        diff = p[:, None, :k] - centers[None]  # (K, B, k)
-        dist = np.sqrt((diff**2).sum(-1))
-        near = np.argmin(dist - radii, axis=1)
-        d = dist[rows, near] - radii[near]
-        closer = d < best
-        grad[closer] = 0.0
-        grad[closer, :k] = (
-            diff[rows, near][closer] / np.maximum(dist[rows, near][closer], 1e-12)[:, None]
-        )
-        best = np.where(closer, d, best)
+    if len(field.ball_r):
+        k = field.ball_c.shape[1]
+        diff = (p[:, None, :k] - field.ball_c) * field.ball_axes  # (K, B, k)
+        dist = np.sqrt((diff * diff).sum(-1))
+        near = np.argmin(dist - field.ball_r, axis=1)
+        best = dist[rows, near] - field.ball_r[near]
+        grad[:, :k] = diff[rows, near] / np.maximum(dist[rows, near], 1e-12)[:, None]
     if len(field.ground):  # clearance z_top - z: the gradient points up (NED: -z)
         closer = field.ground.min() - p[:, 2] < best
         grad[closer] = 0.0
