@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 
 from companion.errors import PlanningError
 from companion.obstacles import ObstacleField, clearance_gradient
@@ -32,6 +33,7 @@ class Roadmap:
     preferred_clearance: float  # m, below this edges cost more (prefer wide passages)
     field: ObstacleField
     resolution: float
+    tree: cKDTree  # over `nodes`: nearest-node queries without scanning the whole lattice
 
     @classmethod
     def build(
@@ -92,7 +94,10 @@ class Roadmap:
             ),
             shape=(k, k),
         )
-        return cls(nodes, node_clear, graph, clearance, preferred_clearance, field, resolution)
+        return cls(
+            nodes, node_clear, graph, clearance, preferred_clearance, field, resolution,
+            cKDTree(nodes),
+        )  # fmt: skip
 
 
 def _clearance_penalty(clearance: NDArray[np.float64], preferred: float) -> NDArray[np.float64]:
@@ -137,17 +142,17 @@ def _visible_links(
     roadmap: Roadmap, p: NDArray[np.float64], relaxed: float, max_links: int = 48
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Roadmap nodes near p that a straight segment from p reaches with `relaxed` clearance."""
-    d = np.linalg.norm(roadmap.nodes - p, axis=1)
-    order = np.argsort(d)
-    near = order[:max_links]
-    near = near[d[near] <= max(4.0 * roadmap.resolution, d[order[0]] + 2.0 * roadmap.resolution)]
+    d, near = roadmap.tree.query(p, k=min(max_links, len(roadmap.nodes)))
+    d, near = np.atleast_1d(d), np.atleast_1d(near).astype(np.int64)  # nearest first
     if near.size == 0:
-        return near, d[near]
+        return near, d
+    within = d <= max(4.0 * roadmap.resolution, d[0] + 2.0 * roadmap.resolution)
+    near, d = near[within], d[within]
     clear = roadmap.field.segment_clearance(
         np.repeat(p[None, :], len(near), axis=0), roadmap.nodes[near]
     )
     ok = clear >= relaxed
-    cost = d[near] * _clearance_penalty(clear, roadmap.preferred_clearance)
+    cost = d * _clearance_penalty(clear, roadmap.preferred_clearance)
     return near[ok], cost[ok]
 
 
