@@ -35,15 +35,20 @@ from companion.planner import Planner
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def fly_mission(planner: Planner, start: np.ndarray, max_replans: int = 60) -> tuple[list, int]:
-    """Receding-horizon replanning until the plan in force ends at the goal."""
+def fly_mission(
+    planner: Planner, start: np.ndarray, max_replans: int = 60
+) -> tuple[list, int, list[float]]:
+    """Receding-horizon replanning until the plan in force ends at the goal: the stats of every
+    plan, the refused replans, and the CPU time (ms) of every successful replan."""
     cfg = planner.cfg
     state = np.zeros((3, planner.dim))
     state[0] = start
-    size, t, stats, refused, plan = None, 0.0, [], 0, None
+    size, t, stats, refused, plan, cpu = None, 0.0, [], 0, None, []
     for k in range(max_replans):
         try:
+            c0 = time.thread_time()
             plan = planner.plan(t, state, size, k)
+            cpu.append((time.thread_time() - c0) * 1e3)
             stats.append(plan.stats)
         except PlanningError:
             if plan is None:
@@ -55,7 +60,7 @@ def fly_mission(planner: Planner, start: np.ndarray, max_replans: int = 60) -> t
         state, size = p, plan.params.size
         if plan.final and np.linalg.norm(state[0] - planner.goal) < 1e-3:
             break
-    return stats, refused
+    return stats, refused, cpu
 
 
 def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
@@ -65,7 +70,7 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
     template = Planner(cfg)
     _ = template.roadmap, template.cost_to_go
     build_ms = (time.perf_counter() - t0) * 1e3
-    stats, refused = [], 0
+    stats, refused, cpu = [], 0, []
     for _ in range(missions):
         planner = Planner(cfg)
         # share the (static) roadmap: what one leader process has after its first replan
@@ -73,15 +78,19 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
         planner.__dict__["cost_to_go"] = template.cost_to_go
         planner.warm_up()  # what the leader does before take-off (OSQP set-ups)
         start = np.asarray(cfg.swarm.start, float) + rng.uniform(-0.05, 0.05, size=cfg.swarm.dim)
-        s, r = fly_mission(planner, start)
+        s, r, c = fly_mission(planner, start)
         stats += s
         refused += r
+        cpu += c
     total = np.array([s.total_ms for s in stats])
     out = {
         f"{name}_replans": len(stats),
         f"{name}_refused": refused,
         f"{name}_replan_median_ms": float(np.median(total)),
         f"{name}_replan_p99_ms": float(np.percentile(total, 99)),
+        # CPU time of the replanning thread: what the machine's other load does not inflate
+        f"{name}_replan_cpu_median_ms": float(np.median(cpu)),
+        f"{name}_replan_cpu_p99_ms": float(np.percentile(cpu, 99)),
         f"{name}_path_median_ms": float(np.median([s.path_ms for s in stats])),
         f"{name}_corridor_median_ms": float(np.median([s.corridor_ms for s in stats])),
         f"{name}_qp_median_ms": float(np.median([s.qp_ms for s in stats])),
@@ -92,6 +101,7 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
     print(
         f"{name}: {len(stats)} replans ({refused} refused), total median "
         f"{out[f'{name}_replan_median_ms']:.2f} ms, p99 {out[f'{name}_replan_p99_ms']:.2f} ms "
+        f"(CPU {out[f'{name}_replan_cpu_median_ms']:.2f} / {out[f'{name}_replan_cpu_p99_ms']:.2f}) "
         f"(path {out[f'{name}_path_median_ms']:.2f}, "
         f"corridor {out[f'{name}_corridor_median_ms']:.2f}, "
         f"QP {out[f'{name}_qp_median_ms']:.2f} ms / {out[f'{name}_qp_iterations_median']:.0f} it); "

@@ -92,7 +92,10 @@ class QpSolver:
         # OSQP's polish (an active-set solve after ADMM) failed on 239 of 250 benchmark replans
         # (degenerate active sets: pinned control points on cell faces) and cost 0.06-0.16 ms.
         polishing=False,
-        max_iter=8000,  # a replan that needs more is better retried than waited for
+        # A replan that needs more is better retried than waited for: at eps 1e-3 OSQP may
+        # not detect a nearly infeasible attempt at all. (The benchmark's solved QPs need at
+        # most ~1,800.)
+        max_iter=4000,
         verbose=False,
         warm_starting=True,
         adaptive_rho=True,
@@ -129,12 +132,17 @@ class QpSolver:
             self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
         else:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
-            if self._last_x is not None:
-                # Warm-start the primal only: the last problem's duals priced other cells'
-                # faces, and starting from them left the iteration tail twice as long (3-D
-                # benchmark p99 1095 -> 633 iterations, the median 175 -> 200).
-                self._solver.warm_start(x=self._last_x, y=np.zeros(self.pattern.m))
-        result = self._run(t0)
+            # Warm-start the primal only: the last problem's duals priced other cells' faces,
+            # and starting from them left the iteration tail twice as long (3-D benchmark p99
+            # 1095 -> 633 iterations, the median 175 -> 200). After a failed solve, start from
+            # zero: the iterates it leaves behind kept a feasible successor from converging.
+            x0 = self._last_x if self._last_x is not None else np.zeros(self.pattern.n)
+            self._solver.warm_start(x=x0, y=np.zeros(self.pattern.m))
+        try:
+            result = self._run(t0)
+        except PlanningError:
+            self._last_x = None
+            raise
         self._last_x = result.x
         return result
 
