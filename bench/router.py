@@ -17,7 +17,13 @@ Alongside, a separate process sleeping 1 ms in a loop measures how late the host
 thread (``host_wakeup_*``) and records every stall over 2 ms. On a shared VM such stalls (tens
 of ms, several per second, hitting every process) set the tail: each one makes every message
 in flight late. The figures are reported as measured, and again without the samples whose
-flight overlapped a host stall (``*_without_host_stalls``), which is the router's own share.
+flight (sender's stamp to arrival, +- 1 ms) overlapped a host stall (``*_without_host_stalls``).
+The exclusion judges the host, not the router: the probe is a process of its own, so a router
+that is merely slow makes its samples late without any stall being recorded; only CPU the
+router burns could delay the probe, and ``router_cpu_percent`` shows how much it uses. A
+message sent just after a stall, queued behind the backlog the stall left, is *not* excluded.
+The router's own lateness (its put time minus the scheduled time, measured inside the router,
+stalls included) is reported too (``*_router_p99_ms``).
 
 Figures go to stdout; the last line is one JSON object with ``added_latency_p50_ms``,
 ``added_latency_p99_ms``, ``delay_error_p99_ms``, ``max_deliveries_per_s`` (and more).
@@ -130,6 +136,7 @@ def router_process(cfg: ScenarioConfig, endpoint: str, epoch: float) -> Iterator
             line = proc.stdout.readline()  # "router listening on ..." (blocks until ready)
             if "listening" not in line:
                 raise RuntimeError(f"router did not start: {line!r}")
+            result["pid"] = proc.pid
             yield result
         finally:
             proc.terminate()
@@ -216,12 +223,14 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
         try:
             time.sleep(0.5)  # let the subscriptions propagate to the router
             receivers.take()
+            cpu0 = cpu_seconds(router["pid"]), time.monotonic()
             wakeup = subprocess.Popen(
                 [sys.executable, "-c", WAKEUP_SCRIPT, str(duration_s)],
                 stdout=subprocess.PIPE,
                 text=True,
             )
             sent, span = publish_for(name, senders, rate_hz, duration_s)
+            cpu1 = cpu_seconds(router["pid"]), time.monotonic()
             host = json.loads(wakeup.communicate(timeout=30)[0])
             receivers.settle()
             samples = receivers.take()
@@ -243,12 +252,29 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
         "received": len(samples),
         "router_delivered": stats.get("delivered"),
         "router_timing_ms": stats.get("timing_error_ms"),
+        "router_cpu_percent": 100 * (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1]),
         "latency_ms": 1e3 * (arrivals - stamps),
         "error_ms": 1e3 * np.abs(arrivals - sched),
         "host_wakeup_ms": [1e3 * host[k] for k in ("p50", "p99", "max")],
         "host_stall_s": sum(t1 - t0 for t0, t1 in host["stalls"]),
         "stalled": stalled,
     }
+
+
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system, s) process `pid` has used so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def router_line(r: dict[str, Any]) -> str:
+    t = r["router_timing_ms"] or {}
+    if t.get("p50") is None:
+        return "router put lateness n/a"
+    return (
+        f"router put lateness (in the router) p50 {t['p50']:.3f} ms, p99 {t['p99']:.2f} ms, "
+        f"max {t['max']:.1f} ms; router CPU {r['router_cpu_percent']:.0f} %"
+    )
 
 
 def pct(x: np.ndarray, q: float) -> float:
@@ -283,7 +309,7 @@ def main() -> int:
         f"[1] d_bar=0, 1+{N_FOLLOWERS} vehicles at 50 Hz, sparse topology: {r['sent']} sent, "
         f"{r['received']} deliveries ({r['received'] / r['span_s']:.0f}/s, router "
         f"{r['router_delivered']}); added latency p50 {pct(lat, 50):.3f} ms, "
-        f"p99 {pct(lat, 99):.3f} ms, max {pct(lat, 100):.1f} ms; {host_line(r)}"
+        f"p99 {pct(lat, 99):.3f} ms, max {pct(lat, 100):.1f} ms; {router_line(r)}; {host_line(r)}"
     )
     quiet = calm(lat, r)
     print(
@@ -294,6 +320,8 @@ def main() -> int:
     result["added_latency_p99_ms"] = pct(lat, 99)
     result["added_latency_max_ms"] = pct(lat, 100)
     result["added_latency_p99_ms_without_host_stalls"] = pct(quiet, 99)
+    result["added_latency_router_p99_ms"] = (r["router_timing_ms"] or {}).get("p99")
+    result["router_cpu_percent"] = r["router_cpu_percent"]
     result["host_wakeup_p99_ms"] = r["host_wakeup_ms"][1]
     result["host_stall_s"] = r["host_stall_s"]
 
@@ -303,8 +331,7 @@ def main() -> int:
     print(
         f"[2] d_bar=0.1 s uniform: {r['received']} deliveries; |delivered - scheduled| "
         f"p50 {pct(err, 50):.3f} ms, p99 {pct(err, 99):.3f} ms, max {pct(err, 100):.1f} ms; "
-        f"delays {pct(lat, 0):.1f}..{pct(lat, 100):.1f} ms; router put lateness "
-        f"{r['router_timing_ms']}; {host_line(r)}"
+        f"delays {pct(lat, 0):.1f}..{pct(lat, 100):.1f} ms; {router_line(r)}; {host_line(r)}"
     )
     quiet = calm(err, r)
     print(
@@ -314,6 +341,7 @@ def main() -> int:
     result["delay_error_p50_ms"] = pct(err, 50)
     result["delay_error_p99_ms"] = pct(err, 99)
     result["delay_error_p99_ms_without_host_stalls"] = pct(quiet, 99)
+    result["delay_error_router_p99_ms"] = (r["router_timing_ms"] or {}).get("p99")
     result["delivered_delay_max_ms"] = pct(lat, 100)
 
     cfg = scenario(full_mesh(N_FOLLOWERS), delay_max_s=0.0)
@@ -330,8 +358,8 @@ def main() -> int:
         ok = ratio >= 0.99 and p50 <= 5.0
         print(
             f"[3] full mesh at {rate:.0f} Hz per vehicle: {per_s:.0f} deliveries/s, "
-            f"{100 * ratio:.1f} % of expected, latency p50 {p50:.2f} ms p99 {p99:.1f} ms -> "
-            f"{'sustained' if ok else 'falls behind'}"
+            f"{100 * ratio:.1f} % of expected, latency p50 {p50:.2f} ms p99 {p99:.1f} ms; "
+            f"{router_line(r)} -> {'sustained' if ok else 'falls behind'}"
         )
         if not ok:
             break

@@ -7,10 +7,14 @@ The router process is itself the Zenoh router (mode ``router``, listening on
 delivery time(s) t + d, d in [0, d̄] (eq. 7), or a loss, then keeps only the deliveries whose edge
 is active *at the delivery time* in the topology schedule (`companion.topology.Schedule`, modes
 of eq. 41-42): eq. (18) mixes ŝ_j(t - d_ij) only for j in N_i(t), i.e. the edge counts when the
-value is used, not when it was sent. The leader's messages are gated by mu_i the same way.
-Deliveries wait in a heap drained by one timer thread and are republished unchanged on
-``swarm/<name>/rx/<i>/<j>``, with the scheduled delivery time attached (8 bytes, float64 s) so a
-receiver can measure the emulator's timing error. Receivers validate everything
+value is used, not when it was sent. The leader's messages are gated by mu_i the same way. (An
+edge that no mode contains is dropped as inactive without asking `decide`: it could never
+deliver, and on a sparse topology skipping it is most of the routing time saved.)
+A sample is routed on the Zenoh thread that delivers it, and what is due at once (d̄ = 0) is
+published right there; later deliveries wait in a heap drained by one timer thread (and by any
+callback that finds one due). They are republished unchanged on ``swarm/<name>/rx/<i>/<j>``,
+with the scheduled delivery time attached (8 bytes, float64 s) so a receiver can measure the
+emulator's timing error. Receivers validate everything
 (`companion.wire`); the router only refuses what it cannot route (a key that names no vehicle)
 and what no receiver could accept (more than `MAX_MESSAGE_BYTES`), and counts both.
 
@@ -25,12 +29,13 @@ time) go out as JSON on ``swarm/<name>/net/stats`` every ``stats_period_s`` and 
 
 from __future__ import annotations
 
+import copy
+import gc
 import heapq
 import itertools
 import json
 import logging
 import math
-import queue
 import signal
 import struct
 import sys
@@ -97,19 +102,31 @@ def load_delay_trace(cfg: ScenarioConfig, config_path: Path | None = None) -> ND
 DROP_REASONS = ("inactive", "loss", "burst_loss", "beyond_d_bar")
 
 
+REASON_INDEX = {r: k for k, r in enumerate(DROP_REASONS)}
+Grid = list[list[int]]
+
+
+def _grid(n: int, value: float = 0) -> list[list[Any]]:
+    return [[value] * n for _ in range(n)]
+
+
 class _Counters:
-    """Per-edge counters as (N+1, N+1) arrays indexed [receiver, sender], so a snapshot for the
-    statistics is a few array copies (the timer thread is never held up by reporting)."""
+    """Per-edge counters as nested lists indexed [receiver][sender]: the data path updates
+    several per message, and a list element costs ~50 ns where a numpy element costs ~250 ns.
+    A snapshot for the statistics copies ~700 short lists (~0.3 ms under the lock, once per
+    statistics period)."""
 
     def __init__(self, n_vehicles: int) -> None:
-        shape = (n_vehicles, n_vehicles)
-        self.offered = np.zeros(shape, dtype=np.int64)  # messages offered to the edge
-        self.delivered = np.zeros(shape, dtype=np.int64)  # copies republished (duplicates too)
-        self.duplicated = np.zeros(shape, dtype=np.int64)  # extra copies made
-        self.dropped = np.zeros((len(DROP_REASONS), *shape), dtype=np.int64)
-        self.delay_hist = np.zeros((*shape, HIST_BINS), dtype=np.int64)
-        self.delay_sum = np.zeros(shape)  # s
-        self.delay_max = np.zeros(shape)  # s
+        n = n_vehicles
+        self.offered: Grid = _grid(n)  # messages offered to the edge
+        self.delivered: Grid = _grid(n)  # copies republished (duplicates too)
+        self.duplicated: Grid = _grid(n)  # extra copies made
+        self.dropped: list[Grid] = [_grid(n) for _ in DROP_REASONS]
+        self.delay_hist: list[list[list[int]]] = [
+            [[0] * HIST_BINS for _ in range(n)] for _ in range(n)
+        ]
+        self.delay_sum: list[list[float]] = _grid(n, 0.0)  # s
+        self.delay_max: list[list[float]] = _grid(n, 0.0)  # s
         self.received = 0  # samples on tx/*
         self.refused: Counter[str] = Counter()  # samples the router could not route
         self.timing: deque[float] = deque(maxlen=TIMING_WINDOW)  # put time - scheduled, s
@@ -118,10 +135,18 @@ class _Counters:
         self.pending_peak = 0
 
     def copy(self) -> _Counters:
-        c = _Counters.__new__(_Counters)
-        for k, v in vars(self).items():
-            setattr(c, k, v.copy() if hasattr(v, "copy") else v)
+        c = copy.copy(self)
+        for name in ("offered", "delivered", "duplicated", "delay_sum", "delay_max"):
+            setattr(c, name, [row[:] for row in getattr(self, name)])
+        c.dropped = [[row[:] for row in grid] for grid in self.dropped]
+        c.delay_hist = [[h[:] for h in row] for row in self.delay_hist]
+        c.refused = self.refused.copy()
+        c.timing = self.timing.copy()
         return c
+
+
+def _total(grid: Grid) -> int:
+    return sum(map(sum, grid))
 
 
 class Router:
@@ -161,12 +186,31 @@ class Router:
             j: [i for i in range(1, self.n + 1) if i != j] for j in range(self.n + 1)
         }
         self._gate: list[list[list[bool]]] = self.schedule.receive_stack.tolist()
-        self._links = {(i, j): LinkState() for j in range(self.n + 1) for i in self._receivers[j]}
+        # An edge that no mode contains can never deliver: its messages are dropped "inactive"
+        # without consulting the channel model (on a sparse topology most edges are such, and
+        # the model's draws were most of the routing time). The others go through the model,
+        # then the gate at delivery time.
+        self._possible = {
+            j: [i for i in rs if any(g[i][j] for g in self._gate)]
+            for j, rs in self._receivers.items()
+        }
+        self._absent = {
+            j: [i for i in rs if i not in self._possible[j]] for j, rs in self._receivers.items()
+        }
+        # links[j][i]: the state of the link j -> i (receivers of j only).
+        self._links = [[LinkState()] * (self.n + 1) for _ in range(self.n + 1)]
         self._c = _Counters(self.n + 1)
-        self._arrivals: queue.SimpleQueue[tuple[str, bytes, float] | None] = queue.SimpleQueue()
-        self._heap: list[tuple[float, int, int, int, bytes]] = []
+        # (delivery time, FIFO order, publisher, payload)
+        self._heap: list[tuple[float, int, zenoh.Publisher, bytes]] = []
         self._order = itertools.count()
-        self._lock = threading.Lock()  # the timer thread updates the counters; stats() copies
+        # One lock for the data path (routing, the heap, publishing, the counters): Zenoh's
+        # callback threads route and publish what is due at once, the timer thread publishes
+        # what comes due later, stats() copies the counters. Publishing under it keeps every
+        # link's deliveries in heap order whichever thread puts them.
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)  # the timer thread waits on it
+        self._wake_at = math.inf  # when the timer thread means to wake next (under _lock)
+        self._stopping = False  # under _lock: callbacks and the timer thread stand down
         self._publishers: dict[tuple[int, int], zenoh.Publisher] = {}
         self._session: zenoh.Session | None = None
         self._sub: zenoh.Subscriber[None] | None = None
@@ -218,22 +262,26 @@ class Router:
         )
 
     def stop(self) -> None:
-        """Stop the timer thread (pending deliveries are dropped) and close the session."""
+        """Stop routing and the timer thread (pending deliveries are dropped), close the
+        session."""
         if self._session is None:
             return
+        if self._sub is not None:
+            self._sub.undeclare()  # no new callbacks; one still running finds _stopping set
+            self._sub = None
+        with self._lock:
+            self._stopping = True
+            self._wake.notify_all()
         self._stop.set()
-        self._arrivals.put(None)  # wake the timer thread
         for thread in (self._thread, self._stats_thread):
             if thread is not None:
                 thread.join(timeout=5.0)
-        if self._sub is not None:
-            self._sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
         self._session.close()
         self._session = None
         if self._error is not None:
-            raise TransportError(f"router timer thread failed: {self._error!r}") from self._error
+            raise TransportError(f"router data path failed: {self._error!r}") from self._error
 
     def __enter__(self) -> Router:
         self.start()
@@ -244,112 +292,131 @@ class Router:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        alive = self._thread is not None and self._thread.is_alive()
+        return alive and self._error is None
 
     # --- data path ----------------------------------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Zenoh's thread: enqueue only. Oversized payloads are not even copied.
+        """Zenoh's network thread, awake for this sample anyway: route it and publish what is
+        due right here. Handing it to the timer thread instead cost a thread wake-up per
+        message, which a busy host serves milliseconds late. Oversized payloads are not even
+        copied."""
         payload = sample.payload
         data = payload.to_bytes() if len(payload) <= MAX_MESSAGE_BYTES else b""
-        self._arrivals.put((str(sample.key_expr), data, self._clock()))
+        arrival = self._clock()
+        key = str(sample.key_expr)
+        try:
+            with self._lock:
+                if self._stopping:
+                    return
+                self._route(key, data, arrival)
+                self._deliver_due(self._clock())
+                # Wake the timer thread only if it would sleep past the new earliest delivery.
+                if self._heap and self._heap[0][0] < self._wake_at:
+                    self._wake.notify()
+        except BaseException as exc:  # noqa: BLE001 - `running` turns False, stop() reports it
+            self._fail(exc)
 
     def _run(self) -> None:
-        """The timer thread: route arrivals, publish what is due, sleep until the next event."""
+        """The timer thread: publish what comes due, sleep until the earliest pending delivery
+        (or until a callback schedules an earlier one)."""
         try:
-            while not self._stop.is_set():
-                self._deliver_due(self._clock())
-                wake = self._heap[0][0] if self._heap else math.inf
-                try:
-                    timeout = min(max(0.0, wake - self._clock()), 1.0)  # 1 s: re-check stop
-                    item = self._arrivals.get(timeout=timeout)
-                except queue.Empty:
-                    continue
-                while item is not None:
-                    self._route(*item)
-                    try:
-                        item = self._arrivals.get_nowait()
-                    except queue.Empty:
-                        item = None
+            with self._lock:
+                while not self._stopping:
+                    self._deliver_due(self._clock())
+                    self._wake_at = self._heap[0][0] if self._heap else math.inf
+                    timeout = min(self._wake_at - self._clock(), 1.0)  # 1 s: re-check stop
+                    if timeout > 0:
+                        self._wake.wait(timeout)
         except BaseException as exc:  # noqa: BLE001 - stop() reports why the router died
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        if self._error is None:
             self._error = exc
-            log.exception("router timer thread failed")
+            log.error("router data path failed", exc_info=exc)
 
     def _route(self, key: str, data: bytes, arrival: float) -> None:
-        """Schedule the deliveries of one message that arrived at `arrival` (s)."""
-        sender = parse_vehicle_id(key)
+        """Schedule the deliveries of one message that arrived at `arrival` (s). Under _lock."""
         c = self._c
-        with self._lock:
-            c.received += 1
-            if sender is None or sender > self.n:
-                c.refused["unknown_sender"] += 1
-                return
-            if not data:
-                c.refused["oversized"] += 1
-                return
-            model, rng, links = self.model, self._rng, self._links
-            copies: list[tuple[float, int]] = []
-            for i in self._receivers[sender]:
-                link = (i, sender)
-                c.offered[i, sender] += 1
-                d = decide(model, links[link], arrival, rng)
-                links[link] = d.state
-                if d.reason is not None:
-                    c.dropped[DROP_REASONS.index(d.reason), i, sender] += 1
-                    continue
-                if len(d.times) > 1:
-                    c.duplicated[i, sender] += len(d.times) - 1
-                copies.extend((t, i) for t in d.times)
-            if not copies:
-                return
-            # Gate every copy by the schedule at its delivery time (one vectorised look-up).
-            when = np.fromiter((t for t, _ in copies), dtype=np.float64, count=len(copies))
-            modes = self.schedule.mode_indices_at(when - self.epoch).tolist()
-            for (t, i), m in zip(copies, modes, strict=True):
-                if not self._gate[m][i][sender]:
-                    c.dropped[0, i, sender] += 1  # "inactive"
-                    continue
-                delay = t - arrival
-                c.delivered[i, sender] += 1
-                c.delay_sum[i, sender] += delay
-                if delay > c.delay_max[i, sender]:
-                    c.delay_max[i, sender] = delay
-                c.delay_hist[i, sender, self._bin(delay)] += 1
-                heapq.heappush(self._heap, (t, next(self._order), i, sender, data))
-            c.pending = len(self._heap)
-            c.pending_peak = max(c.pending_peak, c.pending)
+        c.received += 1
+        sender = parse_vehicle_id(key)
+        if sender is None or sender > self.n:
+            c.refused["unknown_sender"] += 1
+            return
+        if not data:
+            c.refused["oversized"] += 1
+            return
+        model, rng, links = self.model, self._rng, self._links[sender]
+        offered, dropped = c.offered, c.dropped
+        inactive = dropped[REASON_INDEX["inactive"]]
+        for i in self._absent[sender]:
+            offered[i][sender] += 1
+            inactive[i][sender] += 1
+        when: list[float] = []  # delivery times of the copies ...
+        to: list[int] = []  # ... and their receivers
+        for i in self._possible[sender]:
+            offered[i][sender] += 1
+            d = decide(model, links[i], arrival, rng)
+            links[i] = d.state
+            if d.reason is not None:
+                dropped[REASON_INDEX[d.reason]][i][sender] += 1
+                continue
+            times = d.times
+            when.extend(times)
+            if len(times) == 1:
+                to.append(i)
+            else:
+                to.extend([i] * len(times))
+                c.duplicated[i][sender] += len(times) - 1
+        if not when:
+            return
+        # Gate every copy by the schedule at its delivery time (one vectorised look-up).
+        modes = self.schedule.mode_indices_at(np.array(when) - self.epoch).tolist()
+        gate, pubs, heap, order = self._gate, self._publishers, self._heap, self._order
+        delivered = c.delivered
+        for t, i, m in zip(when, to, modes, strict=True):
+            if not gate[m][i][sender]:
+                inactive[i][sender] += 1
+                continue
+            delay = t - arrival
+            delivered[i][sender] += 1
+            c.delay_sum[i][sender] += delay
+            if delay > c.delay_max[i][sender]:
+                c.delay_max[i][sender] = delay
+            c.delay_hist[i][sender][self._bin(delay)] += 1
+            heapq.heappush(heap, (t, next(order), pubs[(i, sender)], data))
+        c.pending = len(heap)
+        if c.pending > c.pending_peak:
+            c.pending_peak = c.pending
 
     def _bin(self, delay: float) -> int:
         d_bar = self.model.delay_max_s
         return 0 if d_bar <= 0 else min(HIST_BINS - 1, max(0, int(HIST_BINS * delay / d_bar)))
 
     def _deliver_due(self, now: float) -> None:
-        heap = self._heap
-        c = self._c
+        """Publish every delivery due by `now` (and any that come due meanwhile). Under _lock."""
+        heap, c, clock = self._heap, self._c, self._clock
         while heap and heap[0][0] <= now:
-            t, _, receiver, sender, data = heapq.heappop(heap)
-            self._publishers[(receiver, sender)].put(data, attachment=ATTACHMENT.pack(t))
-            now = self._clock()
-            with self._lock:
-                c.timing.append(now - t)
-                c.timing_max = max(c.timing_max, now - t)
-                c.pending = len(heap)
+            t, _, pub, data = heapq.heappop(heap)
+            pub.put(data, attachment=ATTACHMENT.pack(t))
+            now = clock()
+            c.timing.append(now - t)
+            if now - t > c.timing_max:
+                c.timing_max = now - t
+        c.pending = len(heap)
 
     # --- statistics ---------------------------------------------------------------------------
 
     def stats(self) -> dict[str, Any]:
         """Everything the router counted, JSON-ready (times in ms). Edges are "sender->receiver"."""
         with self._lock:
-            c = self._c.copy()  # a few array copies; the formatting happens outside the lock
+            c = self._c.copy()  # list copies; the formatting happens outside the lock
         now = self._clock()
         timing = np.fromiter(c.timing, dtype=np.float64)
-        # Plain lists first: indexing numpy scalars edge by edge would cost ~10 ms per snapshot
-        # at N = 24, all of it holding the GIL the timer thread needs.
-        offered, delivered, duplicated = (
-            a.tolist() for a in (c.offered, c.delivered, c.duplicated)
-        )
-        dropped, hist = c.dropped.tolist(), c.delay_hist.tolist()
-        delay_sum, delay_max = c.delay_sum.tolist(), c.delay_max.tolist()
+        offered, delivered, duplicated = c.offered, c.delivered, c.duplicated
+        dropped, hist, delay_sum, delay_max = c.dropped, c.delay_hist, c.delay_sum, c.delay_max
         edges = {}
         for j in range(self.n + 1):
             for i in self._receivers[j]:
@@ -374,12 +441,10 @@ class Router:
             "mode_index": self.schedule.mode_index_at(now - self.epoch) if started else None,
             "received": c.received,
             "refused": dict(sorted(c.refused.items())),
-            "offered": int(c.offered.sum()),
-            "delivered": int(c.delivered.sum()),
-            "duplicated": int(c.duplicated.sum()),
-            "dropped": {
-                r: int(c.dropped[k].sum()) for k, r in enumerate(DROP_REASONS) if c.dropped[k].any()
-            },
+            "offered": _total(offered),
+            "delivered": _total(delivered),
+            "duplicated": _total(duplicated),
+            "dropped": {r: n for r, n in zip(DROP_REASONS, map(_total, dropped)) if n},
             "pending": c.pending,
             "pending_peak": c.pending_peak,
             "timing_error_ms": {
@@ -444,6 +509,10 @@ def run_router(
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         router.start()  # a TransportError here (endpoint unusable) leaves nothing to stop
+        # Everything allocated so far (modules, Zenoh objects, the schedule, the counters) lives
+        # as long as the process: out of the collector's sight, a full collection no longer
+        # walks it while holding the GIL the data path needs.
+        gc.freeze()
         print(f"router listening on {router.endpoint}", flush=True)
         try:
             while not done.wait(0.5):

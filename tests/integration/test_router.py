@@ -16,6 +16,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -403,6 +404,64 @@ def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) ->
     # delay test for why a few percent may arrive late on a shared host).
     skip_timing_if_host_overloaded(probe, on_time / len(samples))
     assert on_time >= 0.9 * len(samples), on_time / len(samples)
+
+
+def test_edges_absent_from_every_mode_drop_everything_as_inactive(paper_config) -> None:
+    """An edge no mode contains is dropped "inactive" without a channel draw (the router's
+    shortcut for sparse topologies); edges some mode contains still meet the loss model."""
+    modes = [
+        {"edges": [[1, 2], [2, 3]], "leader_access": [1]},
+        {"edges": [[2, 3], [3, 4]], "leader_access": [2]},
+    ]
+    cfg = scenario(paper_config, "sparse", modes=modes, switch_period_s=0.2, loss=0.5)
+    endpoint = free_endpoint()
+    router = Router(cfg, listen=endpoint)
+    router.start()
+    try:
+        with swarm("sparse", endpoint) as (tx, rx):
+            sent = tx.run(rate_hz=100.0, duration_s=1.0)
+            samples = rx.settled()
+        stats = router.stats()
+    finally:
+        router.stop()
+    per_sender = {v: sum(1 for s, _, _ in sent if s == v) for v in range(N + 1)}
+    possible = {"1->2", "2->3", "3->4", "0->1", "0->2"}
+    assert len(stats["edges"]) == N * N  # every ordered pair but follower self-loops
+    for name, e in stats["edges"].items():
+        sender = int(name.split("->")[0])
+        assert e["offered"] == per_sender[sender], name
+        if name in possible:
+            assert e["dropped"].get("loss", 0) > 0, (name, e)  # ~50 % of ~100 messages
+            assert e["offered"] == e["delivered"] + sum(e["dropped"].values()), (name, e)
+        else:
+            assert e["dropped"] == {"inactive": e["offered"]} and e["delivered"] == 0, (name, e)
+    assert {f"{s.sender}->{s.receiver}" for s in samples} <= possible
+    assert len(samples) == stats["delivered"] > 0
+
+
+def test_stop_while_samples_keep_arriving(paper_config) -> None:
+    """Routing runs on Zenoh's callback threads: stopping under a stream of samples (callbacks
+    routing and publishing, deliveries pending in the heap) is clean and leaves nothing
+    running."""
+    cfg = scenario(paper_config, "halt", modes=FULL_MESH, delay_max_s=0.05)
+    endpoint = free_endpoint()
+    router = Router(cfg, listen=endpoint)
+    router.start()
+    try:
+        with swarm("halt", endpoint) as (tx, _rx):
+            tx.run(rate_hz=200.0, duration_s=0.3)
+            assert router.running and router.stats()["delivered"] > 0
+            done = []
+            stopper = threading.Thread(target=lambda: done.append(router.stop()))
+            stopper.start()
+            tx.run(rate_hz=200.0, duration_s=0.3)  # still publishing while the router stops
+            stopper.join(timeout=10.0)
+            assert done == [None] and not router.running
+            received = router.stats()["received"]
+            tx.run(rate_hz=200.0, duration_s=0.1)
+            assert router.stats()["received"] == received  # nothing is routed after stop()
+    finally:
+        router.stop()  # a no-op once stopped
 
 
 # --- malformed input ------------------------------------------------------------------------
