@@ -3,12 +3,16 @@
 Implements `companion.vehicle_link.VehicleLink` (DESIGN.md §4 "PX4 behaviour", "Real autopilots
 differ from our SITL", §5 failure behaviour). `mavutil.mavlink_connection` opens the link (its URL
 forms and serial support are what users know) with MAVLink 2 forced; nothing else of mavutil's
-global state is used. A reader thread pulls frames off the link (never blocking the event loop)
-and hands them to the loop in batches; everything else runs on the loop:
+global state is used. UDP links are read on the event loop: the socket is watched while a wait
+needs it, otherwise every `telemetry()` call (the control tick) reads what arrived, so a 50 Hz
+stream costs no wake-ups. Other links (TCP, serial) have a reader thread that pulls frames off
+the link (never blocking the loop) and hands them over in batches (streamed telemetry waits for
+the next `telemetry()` call unless a wait needs it). Everything else runs on the loop:
 
 - COMMAND_LONG with retries when no COMMAND_ACK comes, IN_PROGRESS acks waited out, refusals
   reported with the STATUSTEXT lines the autopilot sent around them;
-- telemetry requested with MAV_CMD_SET_MESSAGE_INTERVAL, never relying on default streams;
+- telemetry requested with MAV_CMD_SET_MESSAGE_INTERVAL, never relying on default streams, and
+  the default streams it does not use switched off;
 - modes set only when HEARTBEAT.system_status is STANDBY or ACTIVE, and confirmed by HEARTBEAT;
 - arming only once the vehicle is armable (fresh position estimate, STANDBY, pre-arm checks);
 - a 1 Hz companion HEARTBEAT and a setpoint keep-alive (PX4 leaves OFFBOARD when the stream stops).
@@ -87,6 +91,25 @@ _EKF_POSITION_FLAGS = ml.EKF_VELOCITY_HORIZ | ml.EKF_POS_HORIZ_ABS | ml.EKF_POS_
 # type_mask, position, velocity, acceleration (local NED), yaw, yaw rate
 _Setpoint = tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float, float]
 _MALFORMED_ERRORS = (ml.MAVError, struct.error, ValueError, IndexError, UnicodeDecodeError)
+_MAX_FRAMES_PER_PUMP = 1000
+_KEEPALIVE_PERIODS = 1.5  # an idle stream still runs at 2/3 of stream_hz, far above PX4's 2 Hz
+# Streams that nobody awaits between control ticks: they do not wake the event loop (see _post).
+_QUIET_TYPES = frozenset(
+    {
+        "LOCAL_POSITION_NED",
+        "ATTITUDE_QUATERNION",
+        "ATTITUDE",
+        "GLOBAL_POSITION_INT",
+        "SYS_STATUS",
+        "EXTENDED_SYS_STATE",
+        "HOME_POSITION",
+        "EKF_STATUS_REPORT",
+    }
+)
+
+
+def _no_type() -> str:
+    return ""
 
 
 class PymavlinkLink:
@@ -105,6 +128,7 @@ class PymavlinkLink:
         clock: Clock | None = None,
         tlog_path: str | os.PathLike[str] | None = None,
         telemetry_hz: float = 50.0,
+        attitude_hz: float = 10.0,
         stream_hz: float = 20.0,
         command_timeout_s: float = 1.0,
         command_retries: int = 3,
@@ -113,12 +137,16 @@ class PymavlinkLink:
         self.url = str(self._url)
         if system_id is not None and not 1 <= system_id <= 255:
             raise ValueError(f"system_id: expected 1..255, got {system_id}")
-        if not telemetry_hz > 0 or not stream_hz >= 2.0:
-            raise ValueError("telemetry_hz must be > 0 and stream_hz >= 2 (PX4 offboard minimum)")
+        if not telemetry_hz > 0 or not attitude_hz > 0 or not stream_hz >= 2.0 * _KEEPALIVE_PERIODS:
+            raise ValueError(
+                "telemetry_hz and attitude_hz must be > 0 and stream_hz >= 3 (the keep-alive, "
+                "at 2/3 of it, must stay above PX4's offboard minimum of 2 Hz)"
+            )
         self._want_sysid = system_id
         self._clock: Clock = clock if clock is not None else WallClock()
         self._tlog_path = tlog_path
         self._telemetry_hz = telemetry_hz
+        self._attitude_hz = attitude_hz
         self._stream_period_s = 1.0 / stream_hz
         self._cmd_timeout_s = command_timeout_s
         self._cmd_retries = command_retries
@@ -132,6 +160,11 @@ class PymavlinkLink:
         self._inbox: collections.deque[tuple[float, Any]] = collections.deque()
         self._inbox_lock = threading.Lock()
         self._wake_pending = False
+        self._waiting = 0  # waits in progress: while > 0 every message wakes the loop
+        self._fd: int | None = None  # the UDP socket read on the loop (else the reader thread)
+        self._watching = False  # the loop wakes for each datagram (while waits need it)
+        self._keepalive: asyncio.TimerHandle | None = None
+        self._link_error: LinkError | None = None  # a keep-alive send failed
         self._changed = asyncio.Event()
         self._service: asyncio.Task[None] | None = None
         self._cmd_lock = asyncio.Lock()
@@ -166,7 +199,6 @@ class PymavlinkLink:
 
         # Offboard streaming (written on the loop).
         self._setpoint: _Setpoint | None = None
-        self._t_setpoint = -math.inf
         self._streaming = False
 
     # --- context manager --------------------------------------------------------------------
@@ -200,11 +232,61 @@ class PymavlinkLink:
 
     def _start_reader(self) -> None:
         self._loop = asyncio.get_running_loop()
+        if isinstance(self._conn, mavutil.mavudp):
+            # UDP: read on the loop, no thread. The socket is watched only while a wait needs
+            # it; otherwise each `telemetry()` call (the control tick) reads what arrived. On a
+            # VM every wake-up of a sleeping process costs ~0.1 ms of CPU (the sender's too),
+            # so a 50 Hz stream would otherwise cost ~100 wake-ups a second per vehicle.
+            self._fd = self._conn.port.fileno()
+            return
         self._stop.clear()
         self._reader = threading.Thread(
             target=self._read_forever, name=f"mavlink-rx {self.url}", daemon=True
         )
         self._reader.start()
+
+    def _watch(self, on: bool) -> None:
+        """Start or stop waking the loop for every datagram (loop reading only)."""
+        if self._fd is None or self._loop is None or on == self._watching:
+            return
+        if on:
+            self._loop.add_reader(self._fd, self._pump)
+        else:
+            self._loop.remove_reader(self._fd)
+        self._watching = on
+
+    def _begin_wait(self) -> None:
+        self._waiting += 1
+        self._watch(True)
+        self._drain()  # what arrived before the wait began
+
+    def _end_wait(self) -> None:
+        self._waiting -= 1
+        if self._waiting == 0:
+            self._watch(False)
+
+    def _pump(self) -> None:
+        """Loop reading: decode every frame waiting on the socket and handle it."""
+        conn = self._conn
+        if conn is None:
+            return
+        handled = 0
+        for _ in range(_MAX_FRAMES_PER_PUMP):  # a flood must not hold the loop forever
+            try:
+                with self._io_lock:
+                    msg = conn.recv_msg()
+            except _MALFORMED_ERRORS:
+                self._malformed += 1
+                continue
+            except OSError as exc:
+                log.debug("read error on %s: %s", self.url, exc)
+                break
+            if msg is None:
+                break
+            self._handle(self._clock.now(), msg)
+            handled += 1
+        if handled:
+            self._changed.set()
 
     def _read_forever(self) -> None:
         """Reader thread: decode frames, stamp them, hand them to the loop. Never touches state."""
@@ -228,9 +310,13 @@ class PymavlinkLink:
             self._post(self._clock.now(), msg)
 
     def _post(self, stamp: float, item: Any) -> None:
+        # Streamed telemetry only wakes the loop when a wait needs it; otherwise the next
+        # `telemetry()` (the control tick) takes it with everything else that arrived: one
+        # loop wake-up per tick instead of one per datagram.
+        quiet = not self._waiting and getattr(item, "get_type", _no_type)() in _QUIET_TYPES
         with self._inbox_lock:
             self._inbox.append((stamp, item))
-            if self._wake_pending:
+            if self._wake_pending or quiet:
                 return
             self._wake_pending = True
         loop = self._loop
@@ -242,7 +328,13 @@ class PymavlinkLink:
             return
 
     def _drain(self) -> None:
+        if self._fd is not None:
+            self._pump()
+            return
         with self._inbox_lock:
+            if not self._inbox:
+                self._wake_pending = False
+                return
             batch = list(self._inbox)
             self._inbox.clear()
             self._wake_pending = False
@@ -427,6 +519,7 @@ class PymavlinkLink:
 
     def telemetry(self) -> VehicleTelemetry:
         self._check_service()
+        self._drain()  # the streamed telemetry that arrived since the last call
         now = self._clock.now()
         return VehicleTelemetry(
             t=now,
@@ -459,9 +552,13 @@ class PymavlinkLink:
         what: str,
         why_not: Callable[[], str | None] | None = None,
     ) -> None:
-        await wait_until(
-            self._changed, ready, timeout_s, what, self.url, why_not, self._check_service
-        )
+        self._begin_wait()
+        try:
+            await wait_until(
+                self._changed, ready, timeout_s, what, self.url, why_not, self._check_service
+            )
+        finally:
+            self._end_wait()
 
     # --- connect ------------------------------------------------------------------------------
 
@@ -488,21 +585,11 @@ class PymavlinkLink:
                 self._start_reader()
                 self._ensure_service()
             deadline = loop.time() + timeout_s
-            while self._t_heartbeat == -math.inf:
-                left = deadline - loop.time()
-                if left <= 0:
-                    break
-                log.info(
-                    "waiting for a heartbeat on %s: %.0f s left (attempt %d/%d)",
-                    self.url,
-                    math.ceil(left),
-                    attempt,
-                    attempts,
-                )
-                self._send_heartbeat()  # udpout/tcp peers only learn about us from our traffic
-                self._changed.clear()
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._changed.wait(), min(left, 1.0))
+            self._begin_wait()
+            try:
+                await self._await_heartbeat(deadline, attempt, attempts)
+            finally:
+                self._end_wait()
             if self._t_heartbeat > -math.inf:
                 break
             log.warning(
@@ -518,6 +605,28 @@ class PymavlinkLink:
                 f"no heartbeat from {who} on {self.url} "
                 f"after {attempts} attempt(s) of {timeout_s:g} s"
             )
+        self._connected_log()
+        await self._request_streams()
+
+    async def _await_heartbeat(self, deadline: float, attempt: int, attempts: int) -> None:
+        loop = asyncio.get_running_loop()
+        while self._t_heartbeat == -math.inf:
+            left = deadline - loop.time()
+            if left <= 0:
+                return
+            log.info(
+                "waiting for a heartbeat on %s: %.0f s left (attempt %d/%d)",
+                self.url,
+                math.ceil(left),
+                attempt,
+                attempts,
+            )
+            self._send_heartbeat()  # udpout/tcp peers only learn about us from our traffic
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), min(left, 1.0))
+
+    def _connected_log(self) -> None:
         log.info(
             "connected to %s system %d (component %d) on %s, mode %s, %s",
             self._autopilot.name,
@@ -529,13 +638,19 @@ class PymavlinkLink:
         )
         if self._autopilot is Autopilot.OTHER:
             log.warning("autopilot is neither PX4 nor ArduPilot: modes and setpoints may not work")
-        await self._request_streams()
 
     async def _request_streams(self) -> None:
-        fast = self._telemetry_hz
+        """Ask for the telemetry the companion uses, at the rate it uses it, and switch off the
+        autopilot's default streams it does not: every message costs the autopilot an encode and
+        a send and this process a wake-up and a decode (25 links share two cores in `sitl up`).
+
+        The position drives the control loop (`telemetry_hz`); the attitude only gives the yaw
+        to hold at (`attitude_hz`). ATTITUDE (Euler) is a fallback for autopilots that refuse
+        ATTITUDE_QUATERNION, so it is switched off only once the quaternion stream is on."""
+        fast, att = self._telemetry_hz, self._attitude_hz
         streams = [
             (ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, fast),
-            (ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, fast),
+            (ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, att),
             (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
             (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
             (ml.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
@@ -543,17 +658,28 @@ class PymavlinkLink:
         ]
         if self._autopilot is Autopilot.ARDUPILOT:
             streams.append((ml.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 2.0))
-        for msg_id, rate in streams:
-            name = ml.mavlink_map[msg_id].msgname if msg_id in ml.mavlink_map else str(msg_id)
-            try:
-                await self.command(
-                    ml.MAV_CMD_SET_MESSAGE_INTERVAL,
-                    (msg_id, 1e6 / rate),
-                    what=f"stream {name} at {rate:g} Hz",
-                )
-            except LinkError as exc:
-                # Not fatal here: waits on that telemetry will fail with a clear message instead.
-                log.warning("%s", exc)
+        accepted = {msg_id for msg_id, rate in streams if await self._set_interval(msg_id, rate)}
+        unused = [ml.MAVLINK_MSG_ID_ALTITUDE]
+        if ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in accepted:
+            unused.append(ml.MAVLINK_MSG_ID_ATTITUDE)
+        else:
+            await self._set_interval(ml.MAVLINK_MSG_ID_ATTITUDE, att)
+        for msg_id in unused:
+            # Best effort: an autopilot that keeps streaming it costs CPU, nothing else.
+            await self._set_interval(msg_id, None, quiet=True)
+
+    async def _set_interval(self, msg_id: int, rate_hz: float | None, quiet: bool = False) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for one message (None = off); True when accepted."""
+        name = ml.mavlink_map[msg_id].msgname if msg_id in ml.mavlink_map else str(msg_id)
+        interval_us = -1.0 if rate_hz is None else 1e6 / rate_hz
+        what = f"stream {name} " + ("off" if rate_hz is None else f"at {rate_hz:g} Hz")
+        try:
+            await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us), what=what)
+        except LinkError as exc:
+            # Not fatal here: waits on that telemetry will fail with a clear message instead.
+            log.log(logging.DEBUG if quiet else logging.WARNING, "%s", exc)
+            return False
+        return True
 
     # --- sending --------------------------------------------------------------------------------
 
@@ -609,6 +735,7 @@ class PymavlinkLink:
             queue: asyncio.Queue[int] = asyncio.Queue()
             self._acks[command] = queue
             t_first = self._clock.now()
+            self._begin_wait()
             try:
                 for attempt in range(retries + 1):
                     self._send(
@@ -651,6 +778,7 @@ class PymavlinkLink:
                     f"{retries + 1} attempt(s) of {timeout_s:g} s"
                 )
             finally:
+                self._end_wait()
                 self._acks.pop(command, None)
 
     async def set_param(
@@ -698,27 +826,45 @@ class PymavlinkLink:
             and task.exception() is not None
         ):
             raise LinkError(f"link {self.url} failed: {task.exception()}") from task.exception()
+        if self._link_error is not None:
+            raise self._link_error
 
     async def _serve(self) -> None:
-        loop = asyncio.get_running_loop()
-        next_heartbeat = loop.time()
+        """1 Hz: the companion HEARTBEAT, the link watch and the tlog flush. The setpoint
+        keep-alive is a timer that every send re-arms (`_send_setpoint`), so a control loop that
+        streams by itself costs no extra wake-ups."""
         while True:
-            now = loop.time()
-            if now >= next_heartbeat:
-                self._send_heartbeat()
-                next_heartbeat = now + 1.0
-                if self._tlog is not None:
-                    self._tlog.flush()
-                age = self._clock.now() - self._t_heartbeat
-                if self._sysid and age > _HEARTBEAT_LOST_S and not self._heartbeat_lost:
-                    self._heartbeat_lost = True
-                    log.error(
-                        "heartbeat from system %d on %s lost (%.1f s)", self._sysid, self.url, age
-                    )
-            stale = self._clock.now() - self._t_setpoint >= self._stream_period_s * 0.999
-            if self._streaming and self._setpoint is not None and stale:
-                self._send_setpoint()
-            await asyncio.sleep(self._stream_period_s)
+            self._drain()  # bounds what waits unread when nobody asks for telemetry
+            self._send_heartbeat()
+            if self._tlog is not None:
+                self._tlog.flush()
+            age = self._clock.now() - self._t_heartbeat
+            if self._sysid and age > _HEARTBEAT_LOST_S and not self._heartbeat_lost:
+                self._heartbeat_lost = True
+                log.error(
+                    "heartbeat from system %d on %s lost (%.1f s)", self._sysid, self.url, age
+                )
+            await asyncio.sleep(1.0)
+
+    def _arm_keepalive(self) -> None:
+        """Re-send the setpoint once `_KEEPALIVE_PERIODS` stream periods pass without a send: a
+        control loop at the stream rate always comes first (no duplicate, no extra wake-up)."""
+        if self._keepalive is not None:
+            self._keepalive.cancel()
+            self._keepalive = None
+        if self._streaming:
+            loop = asyncio.get_running_loop()
+            delay = _KEEPALIVE_PERIODS * self._stream_period_s
+            self._keepalive = loop.call_later(delay, self._keepalive_due)
+
+    def _keepalive_due(self) -> None:
+        self._keepalive = None
+        if not self._streaming or self._setpoint is None:
+            return
+        try:
+            self._send_setpoint()
+        except LinkError as exc:
+            self._link_error = exc  # raised by the next call on the link (`_check_service`)
 
     # --- modes --------------------------------------------------------------------------------
 
@@ -853,6 +999,7 @@ class PymavlinkLink:
         log.info("took off: %.2f m above the local origin", -self._pos[2])
 
     def _current_hold_setpoint(self) -> None:
+        self._drain()
         if not self._position_ok():
             raise LinkError(f"no position estimate from the vehicle on {self.url} to hold at")
         yaw = self.telemetry().yaw
@@ -923,7 +1070,7 @@ class PymavlinkLink:
                 yaw_rate,
             )
         )
-        self._t_setpoint = self._clock.now()
+        self._arm_keepalive()
 
     def set_setpoint(
         self,
@@ -933,7 +1080,8 @@ class PymavlinkLink:
         yaw: float | None = None,
         yaw_rate: float | None = None,
     ) -> None:
-        """Send a local-NED target now and keep re-sending it at the stream rate until replaced."""
+        """Send a local-NED target now and keep re-sending it (at 2/3 of the stream rate) until
+        replaced."""
         self._check_service()
         self._require_connected("set setpoint")
         self._store_setpoint(
@@ -991,6 +1139,10 @@ class PymavlinkLink:
 
     async def close(self) -> None:
         self._streaming = False
+        if self._keepalive is not None:
+            self._keepalive.cancel()
+            self._keepalive = None
+        self._watch(False)
         if self._service is not None:
             self._service.cancel()
             with contextlib.suppress(asyncio.CancelledError):

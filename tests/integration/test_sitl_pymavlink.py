@@ -269,6 +269,39 @@ def test_commands_unsupported_int_and_retransmission(sitl: tuple[SitlServer, Cli
     c.wait("HEARTBEAT", lambda m: not m.base_mode & 128)
 
 
+def test_streams_due_together_share_a_datagram() -> None:
+    """ATTITUDE and ATTITUDE_QUATERNION (both 50 Hz by default) fall due on the same grid of
+    simulation time and leave in one datagram, at their rate."""
+    import socket
+
+    cfg = load(PAPER)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    port = sock.getsockname()[1]
+    server = SitlServer(
+        cfg, fleet=Fleet(cfg.sitl, [ORIGIN]), remote_ports=[port], bind_ports=[0]
+    ).start()
+    parser = mavutil.mavlink.MAVLink(None)
+    datagrams: list[list[str]] = []
+    try:
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            try:
+                data = sock.recv(65535)
+            except TimeoutError:
+                continue
+            datagrams.append([m.get_type() for m in parser.parse_buffer(data) or []])
+    finally:
+        server.stop()
+        sock.close()
+    together = [d for d in datagrams if "ATTITUDE" in d and "ATTITUDE_QUATERNION" in d]
+    attitude = sum(d.count("ATTITUDE") for d in datagrams)
+    assert 35 <= attitude <= 60  # 50 Hz for a second (the first few ms go to start-up)
+    assert len(together) >= 0.9 * attitude
+    assert all(d.count("ATTITUDE") <= 1 for d in datagrams)  # one sample per datagram
+
+
 def test_malformed_input_is_counted(sitl: tuple[SitlServer, Client]) -> None:
     server, c = sitl
     stats = server.endpoints[0].stats

@@ -17,6 +17,7 @@ import contextlib
 import logging
 import math
 import os
+import threading
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -387,6 +388,10 @@ def test_px4_mission_over_udp() -> None:
     # Telemetry was requested explicitly, at the rates the link asked for.
     assert fake.intervals[mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(0.02)
     assert mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in fake.intervals
+    assert fake.intervals[mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] == pytest.approx(0.1)
+    # Default streams the companion does not use are switched off (interval -1).
+    assert fake.intervals[mav2.MAVLINK_MSG_ID_ATTITUDE] < 0
+    assert fake.intervals[mav2.MAVLINK_MSG_ID_ALTITUDE] < 0
     # Takeoff altitude went as AMSL (home 488 m + 2 m), as PX4 reads param7.
     takeoff = [p for c, _, p in fake.commands if c == mav2.MAV_CMD_NAV_TAKEOFF]
     assert takeoff and takeoff[0][6] == pytest.approx(490.0, abs=0.01)
@@ -405,6 +410,27 @@ def test_px4_mission_over_udp() -> None:
     assert 0b100111111000 in masks  # 2552
     assert fake.companion_heartbeats >= 3
     assert all(src == (255, 191) for src in fake.sources)
+
+
+def test_udp_link_reads_on_the_loop_when_asked() -> None:
+    """Over UDP no reader thread wakes per datagram: `telemetry()` reads what arrived since."""
+
+    async def main() -> tuple[list[str], int, int]:
+        async with fake_vehicle(autopilot=PX4) as (_fake, url):
+            link = PymavlinkLink(url, system_id=1)
+            try:
+                await link.connect(5.0, 0)
+                readers = [t.name for t in threading.enumerate() if t.name.startswith("mavlink-rx")]
+                before = link.telemetry().messages_received
+                await asyncio.sleep(0.5)  # 50 Hz position stream, nobody reading
+                after = link.telemetry().messages_received
+                return readers, before, after
+            finally:
+                await link.close()
+
+    readers, before, after = run(main())
+    assert readers == []
+    assert after - before >= 10  # half a second of the 50 Hz stream (25), read in one call
 
 
 def test_ardupilot_guided_takeoff_waits_for_the_ekf() -> None:
@@ -549,7 +575,9 @@ def test_offboard_stream_keeps_px4_in_offboard_and_stops_on_hold() -> None:
                 await link.close()
 
     fake, during, after = run(main())
-    assert during >= 12  # ~10 Hz for 1.5 s
+    # Re-sent 1.5 stream periods after the last send (a 10 Hz control loop would come first):
+    # ~6.7 Hz for 1.5 s, well above PX4's 2 Hz.
+    assert 8 <= during <= 12
     assert after == 0
     assert fake.mode == LOITER
     assert fake.setpoints[-1][1] == 0b110111000111  # velocity only: 3527
