@@ -81,6 +81,7 @@ DEFAULT_GCS_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: 0.0,
 }
 _MAX_RATE_HZ = 500.0  # SET_MESSAGE_INTERVAL cannot ask for more than this
+_MAX_DATAGRAM_BYTES = 1400  # frames sent together stay in one Ethernet MTU
 _ACK_CACHE = 64  # remembered (source, command) answers for retransmissions
 _RETRANSMIT_WINDOW_S = 3.0
 # PX4's flight_sw_version encoding: major << 24 | minor << 16 | patch << 8 | type (255 release).
@@ -152,6 +153,8 @@ class Link:
     default_rates: dict[int, float]
     intervals: dict[int, float] = field(default_factory=dict)  # msg id -> s, only active ones
     next_due: dict[int, float] = field(default_factory=dict)
+    earliest_due: float = math.inf  # min(next_due): `service` skips the link until then
+    outbox: list[bytes] | None = None  # frames of the datagram being assembled, if any
     parser: Any = None
     encoder: Any = None
 
@@ -170,8 +173,13 @@ class Link:
             self.intervals.pop(msg_id, None)
             self.next_due.pop(msg_id, None)
             return
-        self.intervals[msg_id] = 1.0 / min(hz, _MAX_RATE_HZ)
-        self.next_due[msg_id] = t
+        interval = 1.0 / min(hz, _MAX_RATE_HZ)
+        self.intervals[msg_id] = interval
+        # On the grid of whole intervals of simulation time, so that streams at related rates
+        # (50, 10, 5 Hz, ...) fall due together and share one telemetry snapshot and datagram.
+        due = math.ceil(t / interval - 1e-9) * interval
+        self.next_due[msg_id] = due
+        self.earliest_due = min(self.earliest_due, due)
 
     def interval_us(self, msg_id: int) -> int:
         """MESSAGE_INTERVAL value: the interval, or -1 when the stream is off."""
@@ -255,14 +263,34 @@ class VehicleEndpoint:
         enc = link.encoder
         buf = msg.pack(enc)
         enc.seq = (enc.seq + 1) & 0xFF
-        try:
-            link.sock.sendto(buf, link.remote)
-        except OSError:
-            self.stats.tx_errors += 1  # nobody listening (yet) is normal for UDP
+        if link.outbox is not None:
+            link.outbox.append(buf)
             return
-        self.stats.tx_messages += 1
+        self._sendto(link, [buf])
+
+    def _sendto(self, link: Link, frames: list[bytes]) -> None:
+        try:
+            link.sock.sendto(frames[0] if len(frames) == 1 else b"".join(frames), link.remote)
+        except OSError:
+            self.stats.tx_errors += len(frames)  # nobody listening (yet) is normal for UDP
+            return
+        self.stats.tx_messages += len(frames)
         if self.tlog is not None and link.name == "offboard":
-            self._log(buf)
+            for buf in frames:  # a .tlog holds one frame per record
+                self._log(buf)
+
+    def _flush(self, link: Link) -> None:
+        """Send the frames queued by `service` in as few datagrams as fit, as PX4 does: one
+        wake-up and one read for the receiver instead of one per message."""
+        frames, link.outbox = link.outbox or [], None
+        start = size = 0
+        for k, buf in enumerate(frames):
+            if size and size + len(buf) > _MAX_DATAGRAM_BYTES:
+                self._sendto(link, frames[start:k])
+                start, size = k, 0
+            size += len(buf)
+        if size:
+            self._sendto(link, frames[start:])
 
     def _log(self, buf: bytes | bytearray) -> None:
         assert self.tlog is not None
@@ -283,17 +311,25 @@ class VehicleEndpoint:
         self._last_mode, self._last_armed = c.mode, c.armed
         texts = self.fleet.pop_texts(self.index)
         for link in self.links:
-            if changed:
-                self._send(link, self._heartbeat(link))
-            for severity, text in texts:
-                self._send_text(link, severity, text)
-            for msg_id, due in link.next_due.items():
-                if t < due:
-                    continue
-                interval = link.intervals[msg_id]
-                # After a stall skip the missed slots rather than bursting them.
-                link.next_due[msg_id] = due + interval if t - due < interval else t + interval
-                self._emit(link, msg_id)
+            if not changed and not texts and t < link.earliest_due:
+                continue  # the common case: the physics runs far more often than any stream
+            link.outbox = []
+            try:
+                if changed:
+                    self._send(link, self._heartbeat(link))
+                for severity, text in texts:
+                    self._send_text(link, severity, text)
+                for msg_id, due in link.next_due.items():
+                    if t < due:
+                        continue
+                    interval = link.intervals[msg_id]
+                    # After a stall skip the missed slots rather than bursting them (on the grid).
+                    skipped = math.floor((t - due) / interval) if t - due >= interval else 0
+                    link.next_due[msg_id] = due + (skipped + 1) * interval
+                    self._emit(link, msg_id)
+            finally:
+                self._flush(link)
+            link.earliest_due = min(link.next_due.values(), default=math.inf)
 
     def _emit(self, link: Link, msg_id: int) -> None:
         try:

@@ -303,7 +303,11 @@ class SitlServer:
                         self._next_truth = fleet.t + self._truth_period
                     self._record_events()
                     wait = (fleet.t + chunk * dt - sim0) / self.speed + wall0 - time.monotonic()
-                sel.select(timeout=min(max(wait, 0.0), 0.01))
+                # A plain sleep, not a select on the sockets: they are read after every chunk
+                # anyway, and a datagram would wake this thread for nothing (on a VM each wake-up
+                # costs ~0.1 ms of CPU here and in the sender, x 25 vehicles x 20 Hz setpoints).
+                if wait > 0.0:
+                    time.sleep(min(wait, 0.01))
         finally:
             sel.close()
 
