@@ -19,6 +19,13 @@ Per N it reports, from the run folder and a probe:
   the leader's stamp for every message (publish, router, delivery; not the follower's wait for
   its next tick, which is up to one period and is reported separately as the age at use).
 
+Alongside each run a probe process sleeps 1 ms in a loop (as in `bench/router.py`) and records
+every interval over 3 ms in which it was kept off the CPU: a stall of the host (a shared VM) or
+of the whole machine (this swarm's own load and anything else running), which delays every
+process at once. The tick lateness is reported as measured (the headline and the real-time
+criterion) and again without the ticks that overlapped such a stall
+(``*_without_stalls``, clearly a different figure: what the companions' own scheduling costs).
+
 The last line of output is one JSON object with at least ``max_realtime_followers``,
 ``cpu_per_companion_pct``, ``s_latency_p50_ms`` and ``s_latency_p99_ms`` (those three at the
 largest N that ran), plus the per-N details.
@@ -53,6 +60,25 @@ from sitl.launch import read_series, write_scenario  # noqa: E402
 from sitl.ports import loopback_overrides  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
+# The probe: until SIGTERM, sleep 1 ms and record every wake-up over 2 ms late (wall clock).
+STALL_PROBE = """
+import json, signal, time
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+late, stalls = [], []
+while not stop:
+    t = time.time()
+    time.sleep(0.001)
+    now = time.time()
+    late.append(now - t - 0.001)
+    if now - t > 0.003:
+        stalls.append((t, now))
+late.sort()
+n = max(len(late) - 1, 0)
+print(json.dumps({"p50": late[n // 2] if late else None, "p99": late[int(0.99 * n)] if late
+                  else None, "stalls": stalls}))
+"""
+STALL_MARGIN_S = 0.0005  # a tick "meets" a stall if [scheduled, started] overlaps it +- this
 MISS_RATIO_MAX = 0.01
 LATENESS_P99_MAX_MS = 2.0
 COL = {name: k for k, name in enumerate(SERIES_COLUMNS)}
@@ -133,6 +159,33 @@ def _flight_rows(run: Path, i: int) -> np.ndarray:
     return s[s[:, COL["phase"]] == Phase.FLYING.code]
 
 
+def _start_stall_probe() -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-c", STALL_PROBE], stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
+
+
+def _stop_stall_probe(probe: subprocess.Popen[str]) -> dict[str, Any]:
+    probe.terminate()
+    out, _ = probe.communicate(timeout=30)
+    try:
+        return dict(json.loads(out.strip().splitlines()[-1]))
+    except (IndexError, json.JSONDecodeError):
+        return {"p50": None, "p99": None, "stalls": []}
+
+
+def met_stall(
+    scheduled: np.ndarray, started: np.ndarray, stalls: list[tuple[float, float]]
+) -> np.ndarray:
+    """Which ticks (scheduled time, start time; wall clock) overlapped a probe stall."""
+    if not stalls:
+        return np.zeros(len(scheduled), dtype=bool)
+    st = np.asarray(sorted(stalls), dtype=np.float64)  # (K, 2), sequential, non-overlapping
+    k = np.searchsorted(st[:, 0], started + STALL_MARGIN_S, side="right") - 1
+    # The last stall that began before the tick started is the one that ends latest.
+    return (k >= 0) & (st[np.maximum(k, 0), 1] >= scheduled - STALL_MARGIN_S)
+
+
 def run_size(n: int, work: Path) -> dict[str, Any]:
     table = scenario(n)
     cfg = parse(table)
@@ -146,6 +199,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         stdout=out, stderr=subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
     probe = None
+    stall_probe = _start_stall_probe()
     shell_cpu: dict[str, float] = {}
     try:
         deadline = time.monotonic() + 120
@@ -179,6 +233,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         out.close()
         if probe is not None:
             probe.close()
+        host = _stop_stall_probe(stall_probe)
     wall = time.monotonic() - t0
     metrics = (
         json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
@@ -188,7 +243,15 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     ]
     ticks = sum(int(s["loop"]["ticks"]) for s in summaries[1:])
     misses = sum(int(s["loop"]["deadline_misses"]) for s in summaries[1:])
-    late = np.concatenate([_flight_rows(run, i)[:, COL["lateness"]] for i in range(1, n + 1)])
+    rows = np.concatenate([_flight_rows(run, i) for i in range(1, n + 1)])
+    late = rows[:, COL["lateness"]]
+    stalled = met_stall(rows[:, COL["t"]] - late, rows[:, COL["t"]], host["stalls"])
+    quiet = late[~stalled]
+    if rows.size:
+        t_lo, t_hi = float(rows[:, COL["t"]].min()), float(rows[:, COL["t"]].max())
+        stall_s = sum(max(0.0, min(b, t_hi) - max(a, t_lo)) for a, b in host["stalls"])
+    else:
+        stall_s = 0.0
     cpu = [s["cpu"]["flight_pct"] for s in summaries if "cpu" in s]
     lat = np.asarray(probe.latency if probe is not None else [], dtype=np.float64)
     age = [s["leader_latency_ms"]["p50"] for s in summaries[1:] if s["leader_latency_ms"]["p50"]]
@@ -202,6 +265,14 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "deadline_miss_ratio": miss_ratio,
         "tick_lateness_p50_ms": float(np.percentile(late, 50) * 1e3) if late.size else None,
         "tick_lateness_p99_ms": p99_late,
+        # Not the criterion: the same ticks without those that met a probe stall.
+        "tick_lateness_p99_ms_without_stalls": (
+            float(np.percentile(quiet, 99) * 1e3) if quiet.size else None
+        ),
+        "ticks_meeting_stalls_pct": 100.0 * float(stalled.mean()) if stalled.size else None,
+        "stall_s_during_flight": stall_s,
+        "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
+        "probe_wakeup_p99_ms": None if host["p99"] is None else 1e3 * host["p99"],
         "cpu_per_companion_pct": float(np.mean(cpu)) if cpu else None,
         "cpu_leader_pct": summaries[0].get("cpu", {}).get("flight_pct"),
         "cpu_sitl_pct": shell_cpu.get("sitl"),
@@ -274,6 +345,14 @@ def main() -> int:
                 f"goal {r['reached_goal']}  ({r['wall_s']:.0f} s)",
                 flush=True,
             )
+            print(
+                f"        stalls (probe off the CPU > 2 ms) {r['stall_s_during_flight']:.2f} s of "
+                f"the flight, met by {_f(r['ticks_meeting_stalls_pct'], '.1f')} % of ticks; "
+                f"lateness p99 without those ticks {_f(r['tick_lateness_p99_ms_without_stalls'])}"
+                f" ms (not the criterion); probe wake-up p50/p99 "
+                f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms",
+                flush=True,
+            )
             if not r["realtime"] and not args.all:
                 break
     ok = [r["followers"] for r in results if r["realtime"]]
@@ -286,6 +365,9 @@ def main() -> int:
                 "cpu_per_companion_pct": best["cpu_per_companion_pct"],
                 "s_latency_p50_ms": best["s_latency_p50_ms"],
                 "s_latency_p99_ms": best["s_latency_p99_ms"],
+                "tick_lateness_p99_ms": best["tick_lateness_p99_ms"],
+                # Not the criterion: without the ticks that met a stall of the whole machine.
+                "tick_lateness_p99_ms_without_stalls": best["tick_lateness_p99_ms_without_stalls"],
                 "baseline_lateness_ms": baseline,
                 "criteria": {
                     "deadline_miss_ratio_max": MISS_RATIO_MAX,

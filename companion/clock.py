@@ -33,6 +33,7 @@ __all__ = [
     "ManualClock",
     "MonotonicClock",
     "WallClock",
+    "phased_start",
     "run_every",
 ]
 
@@ -40,6 +41,11 @@ log = logging.getLogger(__name__)
 
 # A wall clock may be stepped (NTP) while we sleep: re-read it at least this often (s).
 _MAX_SLEEP_CHUNK_S = 0.5
+# The last stretch of a sleep is a blocking thread sleep (s): asyncio rounds its epoll timeout up
+# to whole milliseconds, so its wake-ups are 0-1 ms late (median ~0.9 ms on the 2-core VM), while
+# `time.sleep` (clock_nanosleep) wakes ~0.1 ms late. Blocking the loop that long is harmless: the
+# telemetry reader and Zenoh run on their own threads.
+PRECISE_WAIT_S = 0.0015
 
 
 class Clock(Protocol):
@@ -57,13 +63,17 @@ class _SystemClock:
         raise NotImplementedError
 
     async def sleep_until(self, t: float) -> None:
+        """Sleep on the loop until `PRECISE_WAIT_S` before t, then finish with a thread sleep."""
         if not math.isfinite(t):
             raise ValueError(f"sleep_until: expected a finite time, got {t!r}")
         while True:
             remaining = t - self.now()
             if remaining <= 0.0:
                 return
-            await asyncio.sleep(min(remaining, _MAX_SLEEP_CHUNK_S))
+            if remaining <= PRECISE_WAIT_S:
+                time.sleep(remaining)
+                continue  # re-read: a stepped wall clock may still be short of t
+            await asyncio.sleep(min(remaining - PRECISE_WAIT_S, _MAX_SLEEP_CHUNK_S))
 
 
 class WallClock(_SystemClock):
@@ -178,6 +188,21 @@ class LoopStats:
             "lateness_max_ms": 1e3 * self.max_lateness_s,
             "duration_max_ms": 1e3 * self.max_duration_s,
         }
+
+
+def phased_start(now: float, period: float, phase: float) -> float:
+    """The first time >= now of the grid k * period + phase * period (phase in [0, 1)).
+
+    On the shared clock this staggers processes that tick at the same rate: with phase i / n,
+    n companions on one machine start their ticks in turn instead of all at once (they would
+    queue for the CPU and make each other late)."""
+    if not (math.isfinite(period) and period > 0.0):
+        raise ValueError(f"phased_start: expected a period > 0 s, got {period!r}")
+    if not 0.0 <= phase < 1.0:
+        raise ValueError(f"phased_start: expected a phase in [0, 1), got {phase!r}")
+    offset = phase * period
+    t = math.floor((now - offset) / period) * period + offset
+    return t if t >= now else t + period
 
 
 TickFn = Callable[[float], None | Awaitable[None]]

@@ -21,10 +21,10 @@ One `Companion` flies one vehicle through its `VehicleLink` and talks to the swa
 - **leader publisher**: s(t) (or, in estimation mode ``point``, the reference point the estimator
   expects, `companion.reference.leader_signal`) at ``network.publish_rate_hz``;
 - **status**: the visible lifecycle state and counters (`companion.wire.StatusReport`) on
-  ``swarm/<name>/status/<id>`` four times a second (from the control ticks once they run, so
-  it never delays one); the leader's carries the swarm start time (chosen once every follower
-  is ready, aligned with the router's topology cycle) and, by its phase, the end of the mission,
-  which every follower follows.
+  ``swarm/<name>/status/<id>`` four times a second (a follower in formation flight twice;
+  from the control ticks once they run, so it never delays one); the leader's carries the swarm
+  start time (chosen once every follower is ready, aligned with the router's topology cycle) and,
+  by its phase, the end of the mission, which every follower follows.
 
 Frames: the scenario frame (NED) inside, each autopilot's local NED frame at the link (a
 translation by the spawn origin, `companion.frames`). Time: the shared wall clock.
@@ -40,6 +40,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -54,7 +55,7 @@ from typing import IO, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.clock import Clock, LoopStats, WallClock, run_every
+from companion.clock import Clock, LoopStats, WallClock, phased_start, run_every
 from companion.config import ScenarioConfig, spawn_positions
 from companion.errors import CompanionError, ConfigError, LinkError, PlanningError
 from companion.estimator import EstimatorGains
@@ -110,6 +111,10 @@ SERIES_COLUMNS = (
     "ix", "iy", "iz", "mu", "n_fresh", "info_age", "lateness",
 )  # fmt: skip
 STATUS_PERIOD_S = 0.25
+# A follower's own status in formation flight: only the leader (its router watch: 8 Hz or more
+# from 4+ followers) and the launcher's view read it, and every status reaches every companion
+# (N^2 deliveries, each a wake-up of a Zenoh thread), so it goes out at half the rate then.
+FOLLOWER_FLIGHT_STATUS_PERIOD_S = 0.5
 FLUSH_PERIOD_S = 1.0
 CONNECT_TIMEOUT_S = 10.0
 CONNECT_RETRIES = 3
@@ -378,6 +383,11 @@ class Companion:
         self._cpu_flight: tuple[float, float] | None = None
         self._ticks = 0
         self._status_every = max(1, round(STATUS_PERIOD_S / cfg.swarm.dt_s))
+        # The leader's router watch needs some follower's status well within T_stale.
+        flight_status_s = min(FOLLOWER_FLIGHT_STATUS_PERIOD_S, 0.5 * self.failsafe.stale_s)
+        self._flight_status_every = max(1, round(flight_status_s / cfg.swarm.dt_s))
+        if cfg.n_followers < 4:  # a few followers, one of them lost: keep the full rate
+            self._flight_status_every = self._status_every
         self._next_flush = self.clock.now() + FLUSH_PERIOD_S
         # Everyone's status, refreshed by the status loop (4 Hz is plenty for a start time and
         # the mission state; validating every status each tick would cost the tick budget).
@@ -434,6 +444,8 @@ class Companion:
                     status.cancel()
         except* CompanionError as group:
             failure = group.exceptions[0]  # type: ignore[assignment]
+        finally:
+            gc.unfreeze()  # frozen for the flight (`_mission`); collectable again after it
         if failure is not None:
             self._enter(Phase.FAILED, str(failure))
             self.exit_code = EXIT_FAILURE
@@ -467,12 +479,19 @@ class Companion:
         helpers: list[asyncio.Task[Any]] = []
         if warm is not None:
             await warm
+        # A full collection walks every object of the process (zenoh, pymavlink's dialect,
+        # numpy, the planner): 10-60 ms on this VM, a late tick whenever one runs. Everything
+        # alive now lives as long as the process: leave it out of the collector's walks.
+        gc.collect()
+        gc.freeze()
         if self.leader is not None:
             helpers.append(tg.create_task(self._replanner(), name="replanner"))
             helpers.append(tg.create_task(self._publisher(), name="publisher"))
+        dt = self.cfg.swarm.dt_s
+        start = phased_start(self.clock.now(), dt, self._phase(0.0))
         helpers.append(
             tg.create_task(
-                run_every(self.cfg.swarm.dt_s, self.clock, self._tick, stats=self.loop_stats),
+                run_every(dt, self.clock, self._tick, stats=self.loop_stats, start=start),
                 name="control",
             )
         )
@@ -488,6 +507,11 @@ class Companion:
                 await self.link.disarm()
             except LinkError as exc:
                 log.warning("disarm: %s", exc)
+
+    def _phase(self, shift: float) -> float:
+        """This vehicle's share of a period, (id + shift) / (N + 1) in [0, 1): the companions on
+        one machine tick in turn (`companion.clock.phased_start`)."""
+        return ((self.id + shift) / (self.cfg.n_followers + 1)) % 1.0
 
     def _warm_planner(self) -> None:
         assert self.leader is not None
@@ -570,7 +594,8 @@ class Companion:
         self._control_running = True
         self._ticks += 1
         if self._ticks % self._status_every == 0:
-            self._status_work()
+            quiet = self.follower is not None and self.sup.phase in _FORMATION
+            self._status_work(publish=not quiet or self._ticks % self._flight_status_every == 0)
 
     def _common_inputs(self, now: float, tel: VehicleTelemetry) -> dict[str, Any]:
         return {
@@ -797,7 +822,10 @@ class Companion:
                 return
             self.net.publish(leader_signal(self.mode, s, L.layout, now), now)
 
-        await run_every(1.0 / self.cfg.network.publish_rate_hz, self.clock, publish)
+        period = 1.0 / self.cfg.network.publish_rate_hz
+        # Half a slot after the leader's own control tick, so the two do not delay each other.
+        start = phased_start(self.clock.now(), period, self._phase(0.5))
+        await run_every(period, self.clock, publish, start=start)
 
     # --- follower -----------------------------------------------------------------------------
 
@@ -927,13 +955,14 @@ class Companion:
         except CompanionError as exc:
             log.debug("status not published: %s", exc)
 
-    def _status_work(self) -> None:
+    def _status_work(self, publish: bool = True) -> None:
         """Refresh everyone's status, publish this one, flush the logs once a second."""
         try:
             self._statuses = self.net.statuses()
         except (CompanionError, ValueError) as exc:
             log.debug("statuses: %s", exc)
-        self._publish_status()
+        if publish:
+            self._publish_status()
         now = self.clock.now()
         if now >= self._next_flush:
             self.logs.flush()

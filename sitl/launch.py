@@ -6,7 +6,8 @@ which then stops the others in order):
 1. the network emulator ``sitl router`` (the Zenoh router, `sitl.router`), and waits until it
    listens;
 2. the SITL fleet ``sitl serve`` (`sitl.serve`, PX4-like MAVLink endpoints), and waits until it
-   serves;
+   serves (these two, the simulated world, run ahead of the companions in the scheduler when
+   permitted: `WORLD_NICE`);
 3. one ``companion run --vehicle i`` per vehicle (`companion.node`), vehicle i on
    ``udpin://127.0.0.1:<sitl.mavlink_base_port + i>`` and the router's endpoint.
 
@@ -69,6 +70,12 @@ LANDING_S = 90.0  # after the mission: land, disarm, exit
 STOP_GRACE_S = 20.0  # a process asked to stop gets this long before SIGKILL
 COMPANION_STOP_S = 75.0  # companions land before they exit on SIGINT
 POLL_S = 0.25
+# The simulated world (vehicles and network) must keep real time even when the software under
+# test saturates the CPU (25 companions on two cores): behind it, every vehicle lags its reference,
+# heartbeats time out and the injected delays grow. So the SITL and the router run ahead of the
+# companions in the scheduler, when we may (root: a negative nice value), and an overloaded
+# machine shows up where it belongs, in the companions' timing.
+WORLD_NICE = -10
 PROGRESS_PERIOD_S = 1.0
 MAX_GAP_S = 0.5  # a series gap longer than this is missing data (NaN), not interpolated
 EDGE_S = 0.1  # a grid time this close to a series' first or last sample takes it (2 ticks at 20 Hz)
@@ -253,6 +260,27 @@ class Proc:
         return "\n".join("    " + ln for ln in lines[-n:])
 
 
+def _renice(proc: Proc, nice: int) -> None:
+    """Best effort: the process's scheduling priority (its main thread, and the threads it starts
+    later inherit it); without the privilege it keeps the normal one."""
+    if proc.popen is None:
+        return
+    pid = proc.popen.pid
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+    except OSError as exc:  # PermissionError for a user without CAP_SYS_NICE
+        log.info("%s keeps its normal scheduling priority (%s)", proc.name, exc.strerror or exc)
+        return
+    # With autogroups (kernel.sched_autogroup_enabled) the CPU is shared between sessions first,
+    # and every process here has a session of its own: the session's nice value is what counts.
+    group = Path(f"/proc/{pid}/autogroup")
+    if group.exists():
+        try:
+            group.write_text(f"{nice}\n", encoding="ascii")
+        except OSError as exc:
+            log.info("%s keeps its session's priority (%s)", proc.name, exc.strerror or exc)
+
+
 def _wait_ready(proc: Proc, ready: Any, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -303,6 +331,7 @@ class Swarm:
             logs / "router.log",
         )
         self.router.start(self._env())
+        _renice(self.router, WORLD_NICE)
         host, port = _endpoint_host_port(self.cfg.network.router_endpoint)
         _wait_ready(self.router, lambda: _tcp_open(host, port), ROUTER_READY_S, "listening")
 
@@ -317,6 +346,7 @@ class Swarm:
         )
         self.sitl.start(self._env())
         sitl = self.sitl
+        _renice(sitl, WORLD_NICE)
         _wait_ready(sitl, lambda: "sitl serve:" in sitl.log_text(), SITL_READY_S, "serving")
 
     def start_companions(self) -> None:

@@ -7,7 +7,16 @@ import time
 
 import pytest
 
-from companion.clock import LoopStats, ManualClock, MonotonicClock, WallClock, run_every
+from companion import clock as clock_module
+from companion.clock import (
+    PRECISE_WAIT_S,
+    LoopStats,
+    ManualClock,
+    MonotonicClock,
+    WallClock,
+    phased_start,
+    run_every,
+)
 
 
 def test_wall_clock_is_unix_time() -> None:
@@ -33,6 +42,45 @@ def test_system_clock_sleep_until_reaches_the_time() -> None:
     # never early; how late is the scheduler's business (measured in bench/swarm.py), so only a
     # sanity bound here, loose enough for a loaded 2-core CI machine
     assert 0.0 <= late < 1.0
+
+
+def test_system_clock_finishes_a_sleep_with_a_short_thread_sleep(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The loop sleep stops PRECISE_WAIT_S early; a thread sleep of at most that does the rest."""
+    waits: list[float] = []
+    real_sleep = time.sleep
+
+    def recording_sleep(s: float) -> None:
+        waits.append(s)
+        real_sleep(s)
+
+    monkeypatch.setattr(clock_module.time, "sleep", recording_sleep)
+
+    async def main() -> float:
+        clock = MonotonicClock()
+        target = clock.now() + 0.03
+        await clock.sleep_until(target)
+        return clock.now() - target
+
+    late = asyncio.run(main())
+    assert late >= 0.0
+    # Unless the loop itself woke past the target (a loaded machine), the end was a thread sleep.
+    assert all(0.0 < w <= PRECISE_WAIT_S for w in waits)
+
+
+def test_phased_start_staggers_on_the_shared_grid() -> None:
+    period = 0.05
+    starts = [phased_start(1000.012, period, k / 4) for k in range(4)]
+    assert starts == pytest.approx([1000.05, 1000.0125, 1000.025, 1000.0375])
+    for k, t in enumerate(starts):
+        assert t >= 1000.012 and t < 1000.012 + period
+        assert (t / period - k / 4) == pytest.approx(round(t / period - k / 4), abs=1e-6)
+    assert phased_start(10.0, 0.5, 0.0) == 10.0  # on the grid already
+    with pytest.raises(ValueError, match="phase"):
+        phased_start(0.0, 0.05, 1.0)
+    with pytest.raises(ValueError, match="period"):
+        phased_start(0.0, 0.0, 0.5)
 
 
 def test_sleep_until_rejects_non_finite_times() -> None:
