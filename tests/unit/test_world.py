@@ -151,10 +151,14 @@ def test_distance_to_rotated_boxes_matches_the_closed_form(
     xs = np.array([x])
     expected = _box_distance(xs, lo_a, hi_a)
     np.testing.assert_allclose(polytope_distance(xs @ R.T, rotated), expected, atol=1e-9)
-    # The residual test is a lower bound of the distance, and zero exactly inside.
+    # The residual test is a lower bound of the distance, and zero inside. (Within rounding of
+    # the surface, where hypothesis likes to probe, either answer is right.)
     excess = halfspace_excess(xs @ R.T, rotated)
     assert excess[0] <= expected[0] + 1e-9
-    assert (excess[0] <= 1e-12) == (expected[0] <= 1e-12)
+    if expected[0] <= 1e-12:
+        assert excess[0] <= 1e-9
+    elif expected[0] > 1e-9:
+        assert excess[0] > 0.0
 
 
 @settings(max_examples=60, deadline=None)
