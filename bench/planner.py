@@ -11,7 +11,10 @@ configs/forest3d.toml (3-D, 8 segments); each planner is warmed up first (`Plann
 the leader does before take-off). Reported per scenario: median and p99 of the total
 replan latency, the median of each stage, refused replans, and the worst excursion of a control
 point from its tightened cell (negative = inside). The roadmap build (once per scenario and
-process) is reported on its own. The last line of output is one JSON object with at least
+process) is reported on its own. Alongside, the host-stall probe (`bench.hoststall`) runs: the
+latencies are given as measured and again without the replans that overlapped a stall of the
+host, and the CPU time of each replan is given too. The last line of output is one JSON object
+with at least
 ``paper_replan_median_ms``, ``paper_replan_p99_ms``, ``3d_replan_median_ms``, ``3d_replan_p99_ms``
 and ``max_excursion_mm``.
 """
@@ -26,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from bench import hoststall
 from companion import config
 from companion.cli_common import limit_math_threads
 from companion.errors import PlanningError
@@ -33,23 +37,26 @@ from companion.params import reference_derivatives
 from companion.planner import Planner
 
 ROOT = Path(__file__).resolve().parents[1]
+STALL_MARGIN_S = 0.0005  # a replan "meets" a host stall if its span overlaps it +- this
 
 
 def fly_mission(
-    planner: Planner, start: np.ndarray, max_replans: int = 60
+    planner: Planner, start: np.ndarray, walls: list[tuple[float, float]], max_replans: int = 60
 ) -> tuple[list, int, list[float]]:
     """Receding-horizon replanning until the plan in force ends at the goal: the stats of every
-    plan, the refused replans, and the CPU time (ms) of every successful replan."""
+    plan, the refused replans, and the CPU time (ms) of every successful replan; the wall-clock
+    span of each successful replan is appended to `walls`."""
     cfg = planner.cfg
     state = np.zeros((3, planner.dim))
     state[0] = start
     size, t, stats, refused, plan, cpu = None, 0.0, [], 0, None, []
     for k in range(max_replans):
         try:
-            c0 = time.thread_time()
+            c0, w0 = time.thread_time(), time.time()
             plan = planner.plan(t, state, size, k)
             cpu.append((time.thread_time() - c0) * 1e3)
             stats.append(plan.stats)
+            walls.append((w0, time.time()))
         except PlanningError:
             if plan is None:
                 raise
@@ -70,7 +77,8 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
     template = Planner(cfg)
     _ = template.roadmap, template.cost_to_go
     build_ms = (time.perf_counter() - t0) * 1e3
-    stats, refused, cpu = [], 0, []
+    stats, refused, cpu, walls = [], 0, [], []
+    probe = hoststall.start()
     for _ in range(missions):
         planner = Planner(cfg)
         # share the (static) roadmap: what one leader process has after its first replan
@@ -78,16 +86,24 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
         planner.__dict__["cost_to_go"] = template.cost_to_go
         planner.warm_up()  # what the leader does before take-off (OSQP set-ups)
         start = np.asarray(cfg.swarm.start, float) + rng.uniform(-0.05, 0.05, size=cfg.swarm.dim)
-        s, r, c = fly_mission(planner, start)
+        s, r, c = fly_mission(planner, start, walls)
         stats += s
         refused += r
         cpu += c
+    host = hoststall.stop(probe)
     total = np.array([s.total_ms for s in stats])
+    span = np.array(walls).reshape(-1, 2)
+    calm = total[~hoststall.overlapping(span[:, 0], span[:, 1], host["stalls"], STALL_MARGIN_S)]
     out = {
         f"{name}_replans": len(stats),
         f"{name}_refused": refused,
         f"{name}_replan_median_ms": float(np.median(total)),
         f"{name}_replan_p99_ms": float(np.percentile(total, 99)),
+        # without the replans that overlapped a host stall (`bench.hoststall`): a separate figure
+        f"{name}_replan_median_ms_without_host_stalls": float(np.median(calm)),
+        f"{name}_replan_p99_ms_without_host_stalls": float(np.percentile(calm, 99)),
+        f"{name}_replans_during_host_stalls": int(len(total) - len(calm)),
+        f"{name}_host_stall_s": hoststall.stalled_seconds(host),
         # CPU time of the replanning thread: what the machine's other load does not inflate
         f"{name}_replan_cpu_median_ms": float(np.median(cpu)),
         f"{name}_replan_cpu_p99_ms": float(np.percentile(cpu, 99)),
@@ -101,7 +117,9 @@ def bench(name: str, path: Path, missions: int) -> dict[str, Any]:
     print(
         f"{name}: {len(stats)} replans ({refused} refused), total median "
         f"{out[f'{name}_replan_median_ms']:.2f} ms, p99 {out[f'{name}_replan_p99_ms']:.2f} ms "
-        f"(CPU {out[f'{name}_replan_cpu_median_ms']:.2f} / {out[f'{name}_replan_cpu_p99_ms']:.2f}) "
+        f"(without the {out[f'{name}_replans_during_host_stalls']} during host stalls: "
+        f"{out[f'{name}_replan_median_ms_without_host_stalls']:.2f} / "
+        f"{out[f'{name}_replan_p99_ms_without_host_stalls']:.2f} ms) "
         f"(path {out[f'{name}_path_median_ms']:.2f}, "
         f"corridor {out[f'{name}_corridor_median_ms']:.2f}, "
         f"QP {out[f'{name}_qp_median_ms']:.2f} ms / {out[f'{name}_qp_iterations_median']:.0f} it); "

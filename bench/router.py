@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from bench import hoststall
 from companion.config import ScenarioConfig, load, to_table, with_overrides
 from companion.transport import enqueue_callback, open_session, rx_subscription, tx_key
 from companion.wire import HEADER, Kind, encode
@@ -64,22 +65,6 @@ from sitl.router import run_router
 cfg = parse(json.loads(Path(sys.argv[1]).read_text()))
 raise SystemExit(run_router(cfg, listen=sys.argv[2], out_dir=Path(sys.argv[3]),
                             epoch=float(sys.argv[4])))
-"""
-WAKEUP_SCRIPT = """
-import json, sys, time
-end = time.time() + float(sys.argv[1])
-late, stalls = [], []
-while time.time() < end:
-    t = time.time()
-    time.sleep(0.001)
-    now = time.time()
-    late.append(now - t - 0.001)
-    if now - t > 0.003:  # the host kept this thread off the CPU for over 2 ms
-        stalls.append((t, now))
-late.sort()
-n = len(late) - 1
-print(json.dumps({"p50": late[n // 2], "p99": late[int(0.99 * n)], "max": late[-1],
-                  "stalls": stalls}))
 """
 STALL_MARGIN_S = 0.001  # a sample "meets" a host stall if its flight overlaps it +- this
 
@@ -224,14 +209,10 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
             time.sleep(0.5)  # let the subscriptions propagate to the router
             receivers.take()
             cpu0 = cpu_seconds(router["pid"]), time.monotonic()
-            wakeup = subprocess.Popen(
-                [sys.executable, "-c", WAKEUP_SCRIPT, str(duration_s)],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
+            probe = hoststall.start()
             sent, span = publish_for(name, senders, rate_hz, duration_s)
             cpu1 = cpu_seconds(router["pid"]), time.monotonic()
-            host = json.loads(wakeup.communicate(timeout=30)[0])
+            host = hoststall.stop(probe)
             receivers.settle()
             samples = receivers.take()
         finally:
@@ -243,9 +224,7 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
     arrivals = np.array([t for _, _, t in samples])
     sched = np.array([struct.unpack("<d", a)[0] if a else np.nan for _, a, _ in samples])
     # Samples in flight while the host stalled every process (seen by the wake-up probe).
-    stalled = np.zeros(len(samples), dtype=bool)
-    for t0, t1 in host["stalls"]:
-        stalled |= (stamps <= t1 + STALL_MARGIN_S) & (arrivals >= t0 - STALL_MARGIN_S)
+    stalled = hoststall.overlapping(stamps, arrivals, host["stalls"], STALL_MARGIN_S)
     return {
         "sent": sent,
         "span_s": span,
@@ -256,7 +235,7 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
         "latency_ms": 1e3 * (arrivals - stamps),
         "error_ms": 1e3 * np.abs(arrivals - sched),
         "host_wakeup_ms": [1e3 * host[k] for k in ("p50", "p99", "max")],
-        "host_stall_s": sum(t1 - t0 for t0, t1 in host["stalls"]),
+        "host_stall_s": hoststall.stalled_seconds(host),
         "stalled": stalled,
     }
 

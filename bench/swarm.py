@@ -52,6 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import hoststall  # noqa: E402
 from companion.config import load, parse, to_table  # noqa: E402
 from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
@@ -60,24 +61,6 @@ from sitl.launch import read_series, write_scenario  # noqa: E402
 from sitl.ports import loopback_overrides  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
-# The probe: until SIGTERM, sleep 1 ms and record every wake-up over 2 ms late (wall clock).
-STALL_PROBE = """
-import json, signal, time
-stop = []
-signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-late, stalls = [], []
-while not stop:
-    t = time.time()
-    time.sleep(0.001)
-    now = time.time()
-    late.append(now - t - 0.001)
-    if now - t > 0.003:
-        stalls.append((t, now))
-late.sort()
-n = max(len(late) - 1, 0)
-print(json.dumps({"p50": late[n // 2] if late else None, "p99": late[int(0.99 * n)] if late
-                  else None, "stalls": stalls}))
-"""
 STALL_MARGIN_S = 0.0005  # a tick "meets" a stall if [scheduled, started] overlaps it +- this
 MISS_RATIO_MAX = 0.01
 LATENESS_P99_MAX_MS = 2.0
@@ -159,33 +142,6 @@ def _flight_rows(run: Path, i: int) -> np.ndarray:
     return s[s[:, COL["phase"]] == Phase.FLYING.code]
 
 
-def _start_stall_probe() -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-c", STALL_PROBE], stdout=subprocess.PIPE, text=True, cwd=ROOT
-    )
-
-
-def _stop_stall_probe(probe: subprocess.Popen[str]) -> dict[str, Any]:
-    probe.terminate()
-    out, _ = probe.communicate(timeout=30)
-    try:
-        return dict(json.loads(out.strip().splitlines()[-1]))
-    except (IndexError, json.JSONDecodeError):
-        return {"p50": None, "p99": None, "stalls": []}
-
-
-def met_stall(
-    scheduled: np.ndarray, started: np.ndarray, stalls: list[tuple[float, float]]
-) -> np.ndarray:
-    """Which ticks (scheduled time, start time; wall clock) overlapped a probe stall."""
-    if not stalls:
-        return np.zeros(len(scheduled), dtype=bool)
-    st = np.asarray(sorted(stalls), dtype=np.float64)  # (K, 2), sequential, non-overlapping
-    k = np.searchsorted(st[:, 0], started + STALL_MARGIN_S, side="right") - 1
-    # The last stall that began before the tick started is the one that ends latest.
-    return (k >= 0) & (st[np.maximum(k, 0), 1] >= scheduled - STALL_MARGIN_S)
-
-
 def run_size(n: int, work: Path) -> dict[str, Any]:
     table = scenario(n)
     cfg = parse(table)
@@ -199,7 +155,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         stdout=out, stderr=subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
     probe = None
-    stall_probe = _start_stall_probe()
+    stall_probe = hoststall.start()
     shell_cpu: dict[str, float] = {}
     try:
         deadline = time.monotonic() + 120
@@ -233,7 +189,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         out.close()
         if probe is not None:
             probe.close()
-        host = _stop_stall_probe(stall_probe)
+        host = hoststall.stop(stall_probe)
     wall = time.monotonic() - t0
     metrics = (
         json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
@@ -245,7 +201,9 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     misses = sum(int(s["loop"]["deadline_misses"]) for s in summaries[1:])
     rows = np.concatenate([_flight_rows(run, i) for i in range(1, n + 1)])
     late = rows[:, COL["lateness"]]
-    stalled = met_stall(rows[:, COL["t"]] - late, rows[:, COL["t"]], host["stalls"])
+    stalled = hoststall.overlapping(
+        rows[:, COL["t"]] - late, rows[:, COL["t"]], host["stalls"], STALL_MARGIN_S
+    )
     quiet = late[~stalled]
     if rows.size:
         t_lo, t_hi = float(rows[:, COL["t"]].min()), float(rows[:, COL["t"]].max())

@@ -671,20 +671,23 @@ class Planner:
         alpha: NDArray[np.float64],
         beta: NDArray[np.float64],
     ) -> str | None:
-        """Why no plan can pass the excursion check, judged from the control points that the
-        equalities fix (P_0..P_2 of the first segment by the start state, the last three at the
-        local goal), or None.
+        """Why the QP cannot be solved, judged from the control points that the equalities fix
+        (P_0..P_2 of the first segment by the start state, the last three at the local goal), or
+        None.
 
-        Those points must fit their cells shrunk by at least the smallest possible shrink (every
-        size sample at d_min; beta >= 0). An attempt that fails this is skipped: OSQP would need
-        hundreds of iterations to prove the same infeasibility.
+        Those points must fit their cells shrunk by the smallest shrink the QP allows (every size
+        sample at d_min, beta >= 0, plus the margin), to within what the solver's tolerance can
+        hide (half the margin, at least the 1 mm certificate). An attempt that fails this is
+        skipped: OSQP needed 1,000-4,000 iterations to give up on such problems. (`alpha`
+        includes the margin.)
         """
-        least = (alpha + beta * self.cfg.formation.d_min_m).max(axis=1) - self.cfg.planner.margin_m
+        least = (alpha + beta * self.cfg.formation.d_min_m).max(axis=1)
+        slack = max(0.5 * self.cfg.planner.margin_m, MAX_EXCURSION_M)
         real = b < INFINITY / 2
         for m, points in ((0, qp.start_points(start, float(durations[0]))), (-1, goal[None])):
             over = points @ A[m].T - (b[m] - least[m])
             worst = float(np.max(np.where(real[m], over, -np.inf)))
-            if worst > MAX_EXCURSION_M:
+            if worst > slack:
                 which = "start state" if m == 0 else "local goal"
                 return f"the {which} leaves its tightened cell by {worst:.3f} m before any solve"
         return None
