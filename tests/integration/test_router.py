@@ -9,6 +9,7 @@ transport under test elsewhere. Timing-sensitive tests run the router in its own
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -228,9 +229,11 @@ class Senders:
         sent = []
         period = 1.0 / rate_hz
         t0 = time.time()
-        while time.time() - t0 < duration_s:
+        for k in itertools.count():
+            if time.time() - t0 >= duration_s:
+                break
             self.seq += 1
-            tick = t0 + (self.seq - 1) * period
+            tick = t0 + k * period
             for v, pub in enumerate(self.pubs):
                 due = tick + v * period / len(self.pubs)
                 while (wait := due - time.time()) > 0:
@@ -261,6 +264,11 @@ def swarm(name: str, endpoint: str) -> Iterator[tuple[Senders, Receivers]]:
 # --- statistics of delays and losses --------------------------------------------------------
 
 
+def offered_count(sent: list[tuple[int, Any, Any]]) -> int:
+    """Messages offered to edges: the leader's go to every follower, a follower's to the rest."""
+    return sum(N if v == 0 else N - 1 for v, _, _ in sent)
+
+
 def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_path) -> None:
     d_bar, loss = 0.05, 0.10
     cfg = scenario(paper_config, "stat", modes=FULL_MESH, delay_max_s=d_bar, loss=loss)
@@ -268,8 +276,13 @@ def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_
     with router_process(cfg, endpoint, tmp_path), swarm("stat", endpoint) as (tx, rx):
         with host_probe(3.0) as probe:
             sent = tx.run(rate_hz=250.0, duration_s=3.0)
+            # a slow host sends fewer in 3 s: top up (bounded) until 10,000 are offered
+            for _ in range(10):
+                if offered_count(sent) >= 10_000:
+                    break
+                sent += tx.run(rate_hz=250.0, duration_s=1.0)
         samples = rx.settled()
-    offered = sum(N if v == 0 else N - 1 for v, _, _ in sent)
+    offered = offered_count(sent)
     assert offered >= 10_000
     delivered = {(s.receiver, s.sender, s.seq) for s in samples}
     assert len(delivered) == len(samples)  # no duplication configured
@@ -298,7 +311,7 @@ def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_
     assert stats["dropped"]["loss"] == offered - len(delivered)
     assert stats["delivered"] == len(delivered) and stats["offered"] == offered
     skip_timing_if_host_overloaded(probe, detail)
-    assert np.median(late) <= 0.001 and within >= 0.75, detail
+    assert np.median(late) <= 0.002 and within >= 0.75, detail  # the issue's "+ 2 ms"
 
 
 def test_zero_delay_no_loss_exactly_once_in_order(paper_config, tmp_path) -> None:
