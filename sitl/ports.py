@@ -8,6 +8,7 @@ before it starts anything.
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import numpy as np
 
@@ -28,11 +29,24 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
+def _ephemeral_low() -> int:
+    """Where the OS starts handing out ports to sockets bound to port 0 (Linux; else 32768)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_udp_block(n: int, attempts: int = 500) -> int:
-    """A base port with n consecutive free UDP ports on 127.0.0.1 (PX4's 14540+i layout)."""
+    """A base port with n consecutive free UDP ports on 127.0.0.1 (PX4's 14540+i layout).
+
+    Chosen below the OS's ephemeral range: a block inside it could be handed to some process's
+    port-0 socket (the SITL's own, Zenoh's) between this check and the companions binding it.
+    """
     rng = np.random.default_rng()
+    high = max(min(_ephemeral_low(), 60000) - n, 20001)
     for _ in range(attempts):
-        base = int(rng.integers(20000, 60000 - n))
+        base = int(rng.integers(20000, high))
         socks = []
         try:
             for i in range(n):
