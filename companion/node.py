@@ -116,6 +116,9 @@ STATUS_PERIOD_S = 0.25
 # (N^2 deliveries, each a wake-up of a Zenoh thread), so it goes out at half the rate then.
 FOLLOWER_FLIGHT_STATUS_PERIOD_S = 0.5
 FLUSH_PERIOD_S = 1.0
+# After a tick that started over T_stale / 2 late, the leader waits this long before it judges
+# the followers silent: one follower status period in flight plus one refresh of its cache.
+STATUS_GRACE_S = FOLLOWER_FLIGHT_STATUS_PERIOD_S + STATUS_PERIOD_S
 CONNECT_TIMEOUT_S = 10.0
 CONNECT_RETRIES = 3
 POSITION_TIMEOUT_S = 90.0
@@ -392,6 +395,7 @@ class Companion:
         # Everyone's status, refreshed by the status loop (4 Hz is plenty for a start time and
         # the mission state; validating every status each tick would cost the tick budget).
         self._statuses: Mapping[int, StatusSample] = {}
+        self._stalled_at = -math.inf  # the leader's last tick that started > T_stale / 2 late
         self._row = np.full(len(SERIES_COLUMNS), np.nan)
         layout = Layout(
             cfg.planner.segments, cfg.planner.degree, self.dim, cfg.formation.size_model
@@ -692,14 +696,32 @@ class Companion:
             over = True  # the very first plan failed: there is nothing to fly
         info_age = 0.0
         if self.start_time is not None and self.cfg.n_followers and self.sup.phase in _FORMATION:
-            # No status from any follower: the swarm network is gone (the router died) and the
-            # followers are holding; flying on would run the leader into the ones ahead of it.
-            others = [st for v, st in self._statuses.items() if v != 0]
-            # Followers that said they are landing, landed or failed are out of the way.
-            if not others or any(st.report.phase not in _OUT_OF_FORMATION for st in others):
-                heard = max((st.stamp for st in others), default=-math.inf)
-                info_age = now - max(heard, self.start_time)
+            info_age = self._followers_silent_for(now)
+            if info_age > self.failsafe.stale_s:
+                # The cache is refreshed at the status rate: look at the newest before holding.
+                self._refresh_statuses()
+                info_age = self._followers_silent_for(now)
+            if self._row[18] > self.failsafe.stale_s / 2:
+                # This tick starts more than T_stale / 2 late: this process (or the whole host)
+                # was kept off the CPU, and the followers' statuses sent meanwhile may still be
+                # on their way. A leader that holds does not resume, and the followers fly on
+                # around it, so judge silence only once the statuses had time to come in.
+                self._stalled_at = now
+            if now - self._stalled_at < STATUS_GRACE_S:
+                info_age = 0.0
         return TickInputs(info_age_s=info_age, mission_over=over, **self._common_inputs(now, tel))
+
+    def _followers_silent_for(self, now: float) -> float:
+        """How long no status came from any follower in formation (since the start): when the
+        swarm network is gone (the router died) the followers are holding, and flying on would
+        run the leader into the ones ahead of it."""
+        assert self.start_time is not None
+        others = [st for v, st in self._statuses.items() if v != 0]
+        # Followers that said they are landing, landed or failed are out of the way.
+        if others and all(st.report.phase in _OUT_OF_FORMATION for st in others):
+            return 0.0
+        heard = max((st.stamp for st in others), default=-math.inf)
+        return now - max(heard, self.start_time)
 
     def _leader_flight(self, now: float, p: NDArray[np.float64], tel: VehicleTelemetry) -> None:
         """The leader's p_r(t), d_r(t) from the plan in effect, its setpoint, the mission's end."""
@@ -955,12 +977,15 @@ class Companion:
         except CompanionError as exc:
             log.debug("status not published: %s", exc)
 
-    def _status_work(self, publish: bool = True) -> None:
-        """Refresh everyone's status, publish this one, flush the logs once a second."""
+    def _refresh_statuses(self) -> None:
         try:
             self._statuses = self.net.statuses()
         except (CompanionError, ValueError) as exc:
             log.debug("statuses: %s", exc)
+
+    def _status_work(self, publish: bool = True) -> None:
+        """Refresh everyone's status, publish this one, flush the logs once a second."""
+        self._refresh_statuses()
         if publish:
             self._publish_status()
         now = self.clock.now()
