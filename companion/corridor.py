@@ -126,13 +126,13 @@ class _Balls:
 
     @classmethod
     def of(cls, field: ObstacleField, dim: int) -> _Balls:
-        n_c, n_s = len(field.circle_r), len(field.sphere_r)
-        centers = np.zeros((n_c + n_s, dim))
-        centers[:n_c, :2] = field.circle_c
-        if n_s:
-            centers[n_c:] = field.sphere_c
-        axes = np.arange(dim)[None, :] < np.concatenate([np.full(n_c, 2), np.full(n_s, 3)])[:, None]
-        return cls(centers, np.concatenate([field.circle_r, field.sphere_r]), axes)
+        """The field's merged balls (`ObstacleField.ball_c`), padded to the world's dim."""
+        k = field.ball_c.shape[1]
+        centers = np.zeros((len(field.ball_r), dim))
+        centers[:, :k] = field.ball_c
+        axes = np.zeros((len(field.ball_r), dim), dtype=bool)
+        axes[:, :k] = field.ball_axes
+        return cls(centers, field.ball_r, axes)
 
     def closest_pairs(
         self, a: NDArray[np.float64], b: NDArray[np.float64]
