@@ -36,6 +36,7 @@ from sitl.ports import free_endpoint
 N = 4  # followers
 LEN = 9
 RULES = Rules(N + 1, LEN, max_age_s=0.15, skew_tolerance_s=0.05)
+RULES_SLOW_HOST = Rules(N + 1, LEN, max_age_s=2.0, skew_tolerance_s=0.05)
 WAIT_S = 5.0
 
 
@@ -201,8 +202,10 @@ def injector(zrouter: str) -> Iterator[zenoh.Session]:
         session.close()
 
 
-def transports(endpoint: str, mode: str, ids: range = range(N + 1)) -> list[ZenohTransport]:
-    return [ZenohTransport("t", i, RULES, endpoint=endpoint, mode=mode) for i in ids]  # type: ignore[arg-type]
+def transports(
+    endpoint: str, mode: str, ids: range = range(N + 1), rules: Rules = RULES
+) -> list[ZenohTransport]:
+    return [ZenohTransport("t", i, rules, endpoint=endpoint, mode=mode) for i in ids]  # type: ignore[arg-type]
 
 
 def close_all(items: list[ZenohTransport]) -> None:
@@ -248,7 +251,9 @@ def test_emulated_mode_receives_only_its_rx_keys(zrouter: str, injector: zenoh.S
 def test_malformed_publishes_are_counted_and_never_delivered(
     zrouter: str, injector: zenoh.Session
 ) -> None:
-    (f1,) = transports(zrouter, "emulated", range(1, 2))
+    # Messages may age 2 s here: a host stall between the puts and their validation must not
+    # turn the good ones stale (the stale and future ones are 10 s off).
+    (f1,) = transports(zrouter, "emulated", range(1, 2), RULES_SLOW_HOST)
     try:
         time.sleep(0.3)
         now = time.time()
