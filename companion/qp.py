@@ -21,6 +21,10 @@ from scipy import sparse
 from companion.errors import PlanningError
 
 INFINITY = 1e30  # OSQP's infinity
+# `refine` tightens the tolerances this many times: at 1e-4 a row is met to ~1 mm over a horizon
+# of metres, well inside the planner's 1 cm margin (100x: 4 % more ADMM iterations in all on the
+# 3-D benchmark).
+REFINE_FACTOR = 10
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -81,7 +85,7 @@ class QpSolver:
     eps_abs + eps_rel * |A x| (metres here): millimetres at 1e-3 over a horizon of several metres,
     centimetres at its default. Tolerances here are 1e-3;
     the planner tightens every cell by an explicit margin (`planner.margin_m`, 1 cm) and measures
-    every result, and when one still misses, `refine` continues from it with 100x tighter
+    every result, and when one still misses, `refine` continues from it with 10x tighter
     tolerances instead of starting over. (Against 2e-4 with a 2 mm margin this cut the
     benchmark's median ADMM iterations 250 -> 200 on the paper scenario and 262 -> 175 in 3-D.)
     """
@@ -99,6 +103,10 @@ class QpSolver:
         verbose=False,
         warm_starting=True,
         adaptive_rho=True,
+        # OSQP's default (0) times its set-up to choose how often rho adapts, so the same QP took
+        # different iteration counts on a busy host (p99 1,375 where a quiet run had 600): a
+        # fixed interval makes every solve, hence every plan, repeatable.
+        adaptive_rho_interval=25,
     )
 
     def __init__(self, pattern: QpPattern) -> None:
@@ -117,9 +125,13 @@ class QpSolver:
         a_values: NDArray[np.float64],
         l: NDArray[np.float64],
         u: NDArray[np.float64],
+        x0: NDArray[np.float64] | None = None,
     ) -> QpResult:
-        """Solve with these values (caller's entry order); raise `PlanningError` unless OSQP
-        reports the problem solved."""
+        """Solve with these values (caller's entry order), warm-started from the primal `x0`
+        (default: the last solution); raise `PlanningError` unless OSQP reports the problem
+        solved."""
+        if x0 is not None and (np.shape(x0) != (self.pattern.n,) or not np.all(np.isfinite(x0))):
+            raise ValueError(f"x0 must be {self.pattern.n} finite values, got shape {np.shape(x0)}")
         t0 = time.perf_counter()
         px = np.ascontiguousarray(p_values[self._p_order], dtype=np.float64)
         ax = np.ascontiguousarray(a_values[self._a_order], dtype=np.float64)
@@ -132,12 +144,13 @@ class QpSolver:
             self._solver.setup(self._P, q, self._A, l, u, **self.SETTINGS)
         else:
             self._solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
-            # Warm-start the primal only: the last problem's duals priced other cells' faces,
-            # and starting from them left the iteration tail twice as long (3-D benchmark p99
-            # 1095 -> 633 iterations, the median 175 -> 200). After a failed solve, start from
-            # zero: the iterates it leaves behind kept a feasible successor from converging.
+        # Warm-start the primal only: the last problem's duals priced other cells' faces, and
+        # starting from them left the iteration tail twice as long (3-D benchmark p99 1095 -> 633
+        # iterations, the median 175 -> 200). After a failed solve, start from zero: the iterates
+        # it leaves behind kept a feasible successor from converging.
+        if x0 is None:
             x0 = self._last_x if self._last_x is not None else np.zeros(self.pattern.n)
-            self._solver.warm_start(x=x0, y=np.zeros(self.pattern.m))
+        self._solver.warm_start(x=x0, y=np.zeros(self.pattern.m))
         try:
             result = self._run(t0)
         except PlanningError:
@@ -160,11 +173,11 @@ class QpSolver:
             )  # fmt: skip
 
     def refine(self) -> QpResult:
-        """Re-solve the last problem, warm-started, with 100x tighter tolerances."""
+        """Re-solve the last problem, warm-started, with REFINE_FACTOR times tighter tolerances."""
         if self._solver is None:
             raise PlanningError("refine() before any solve()")
         t0 = time.perf_counter()
-        eps = {k: self.SETTINGS[k] / 100 for k in ("eps_abs", "eps_rel")}
+        eps = {k: self.SETTINGS[k] / REFINE_FACTOR for k in ("eps_abs", "eps_rel")}
         self._solver.update_settings(**eps)
         try:
             return self._run(t0)

@@ -60,3 +60,17 @@ def test_prepare_then_solve_equals_a_cold_solve() -> None:
     warm.prepare()
     res = warm.solve(np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
     np.testing.assert_allclose(res.x, cold.x, atol=TOL)
+
+
+def test_a_given_start_point_is_used_and_checked() -> None:
+    solver = QpSolver(box_qp())
+    lo, hi = np.array([-np.inf, -10, -10]), np.array([1.0, 10, 10])
+    args = (np.ones(2), -np.array([2.0, 2.0]), np.ones(4), lo, hi)
+    cold = solver.solve(*args, x0=np.array([-9.0, 9.0]))
+    warm = solver.solve(*args, x0=cold.x)
+    np.testing.assert_allclose(warm.x, [0.5, 0.5], atol=TOL)
+    assert warm.iterations <= cold.iterations
+    with pytest.raises(ValueError, match="x0 must be 2 finite values"):
+        solver.solve(*args, x0=np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="x0 must be 2 finite values"):
+        solver.solve(*args, x0=np.zeros(3))
