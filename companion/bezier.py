@@ -146,6 +146,30 @@ def third_difference_cost_matrix(n: int) -> NDArray[np.float64]:
 
 
 @lru_cache(maxsize=64)
+def interpolation_matrix(n: int) -> NDArray[np.float64]:
+    """(n + 1, n + 1): the control points of the degree-n curve through samples at tau = j / n,
+    P = matrix @ samples (the inverse of the Bernstein basis at those nodes)."""
+    _check_degree(n)
+    m = np.linalg.inv(bernstein(n, np.linspace(0.0, 1.0, n + 1)))
+    m.setflags(write=False)
+    return m
+
+
+def piecewise_positions(
+    control_points: NDArray[np.float64], durations: NDArray[np.float64], t0: float, t: ArrayLike
+) -> NDArray[np.float64]:
+    """p(t), (K, dim), of segments (M, n + 1, dim) played back to back from t0, t (K,) clamped
+    to their span: `BezierTrajectory.eval` without building one (a hot-path helper)."""
+    P = np.asarray(control_points, dtype=np.float64)
+    T = np.asarray(durations, dtype=np.float64)
+    starts = t0 + np.concatenate([[0.0], np.cumsum(T)[:-1]])
+    tc = np.clip(np.asarray(t, dtype=np.float64), t0, starts[-1] + T[-1])
+    idx = np.searchsorted(starts[1:], tc, side="right")
+    tau = np.clip((tc - starts[idx]) / T[idx], 0.0, 1.0)
+    return np.einsum("kj,kjd->kd", bernstein(P.shape[1] - 1, tau), P[idx])
+
+
+@lru_cache(maxsize=64)
 def _bernstein_to_power(n: int) -> NDArray[np.float64]:
     """M, (n + 1, n + 1): power coefficients in tau, a = M @ P, so p(tau) = sum_k a_k tau^k.
 

@@ -15,7 +15,9 @@ from companion.bezier import (
     derivative_cost_matrix,
     derivative_matrix,
     endpoint_rows,
+    interpolation_matrix,
     jerk_cost_matrix,
+    piecewise_positions,
     third_difference_cost_matrix,
 )
 
@@ -307,3 +309,19 @@ def test_trajectory_rejects_mixed_segments() -> None:
         BezierTrajectory(())
     with pytest.raises(ValueError, match="t0"):
         BezierTrajectory((a,), t0=float("inf"))
+
+
+@pytest.mark.parametrize("n", [1, 4, 5, 9])
+def test_interpolation_matrix_recovers_control_points_from_equispaced_samples(n: int) -> None:
+    cp = np.random.default_rng(n).normal(size=(n + 1, 3))
+    samples = _bezier_direct(cp, np.linspace(0.0, 1.0, n + 1))
+    np.testing.assert_allclose(interpolation_matrix(n) @ samples, cp, atol=1e-9)
+
+
+def test_piecewise_positions_match_the_trajectory_inside_and_beyond_its_span() -> None:
+    rng = np.random.default_rng(7)
+    cp = rng.normal(size=(3, 6, 2))
+    durations = np.array([0.7, 1.3, 0.4])
+    traj = BezierTrajectory(tuple(BezierSegment(c, T) for c, T in zip(cp, durations)), t0=2.0)
+    t = np.concatenate([[1.0, 2.0, 2.7, 4.0, 4.4, 9.0], rng.uniform(2.0, 4.4, 50)])
+    np.testing.assert_allclose(piecewise_positions(cp, durations, 2.0, t), traj.eval(t), atol=1e-12)
