@@ -49,7 +49,12 @@ class Polytope:
 
     def shrunk(self, delta: float) -> Polytope:
         """Every face moved inward by `delta` metres (eq. 14 with unit normals)."""
-        return Polytope(self.A, self.b - delta)
+        # The rows are unit normals already: skip __post_init__'s checks and normalisation
+        # (16 -> 1.4 us a cell).
+        out = object.__new__(Polytope)
+        object.__setattr__(out, "A", self.A)
+        object.__setattr__(out, "b", frozen_array(self.b - float(delta)))
+        return out
 
 
 @dataclass(frozen=True, slots=True, eq=False)
