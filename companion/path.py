@@ -335,7 +335,10 @@ def cut_horizon(
     whether the end is the path's end (the global goal).
 
     Long legs are split in halves (longest first) until there are enough; with more legs than
-    wanted within the horizon, the horizon ends at the last vertex that fits.
+    wanted within the horizon, the horizon ends at the last vertex that fits. Where the horizon
+    would end less than half an average leg past a vertex, it reaches on to that length: such a
+    stub became a last segment of a fraction of the others' duration with 10^4 times their jerk
+    weight (1/T^5), and OSQP needed 1,500-2,600 ADMM iterations on those QPs (median 125).
     """
     legs = np.linalg.norm(np.diff(path, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(legs)])
@@ -344,9 +347,11 @@ def cut_horizon(
         pts = path
     else:
         k = int(np.searchsorted(cum, horizon, side="right"))  # path[k-1] within, path[k] beyond
-        s = (horizon - cum[k - 1]) / legs[k - 1]
-        end = path[k - 1] + s * (path[k] - path[k - 1])
+        # a stub past path[k-1] is lengthened to half an average leg (or the whole next leg)
+        stub = max(horizon - cum[k - 1], min(0.5 * horizon / segments, legs[k - 1]))
+        end = path[k - 1] + (stub / legs[k - 1]) * (path[k] - path[k - 1])
         pts = np.vstack([path[:k], end[None, :]])
+        final = stub >= legs[k - 1] and k == len(path) - 1
     if len(pts) - 1 > segments:
         pts = pts[: segments + 1]
         final = False

@@ -80,6 +80,19 @@ def test_cut_horizon_gives_exactly_m_legs() -> None:
     np.testing.assert_allclose(truncate(path, 5.0), path[:3])
 
 
+def test_cut_horizon_leaves_no_stub_past_a_vertex() -> None:
+    """A horizon ending 5 cm past a corner reaches on to half an average leg (1 m here): a stub
+    would be a last segment with a tiny duration and a huge jerk weight."""
+    path = np.array([[0.0, 0.0], [5.95, 0.0], [5.95, 4.0]])
+    legs, final = cut_horizon(path, 6.0, 3)
+    assert not final
+    np.testing.assert_allclose(legs[-1], [5.95, 1.0])
+    assert np.linalg.norm(np.diff(legs, axis=0), axis=1).min() >= 1.0 - 1e-12
+    legs, final = cut_horizon(np.array([[0.0, 0.0], [5.95, 0.0], [5.95, 0.3]]), 6.0, 3)
+    np.testing.assert_allclose(legs[-1], [5.95, 0.3])  # at most to the next vertex: the goal
+    assert final
+
+
 def test_reuse_route_continues_from_a_new_start() -> None:
     field = ObstacleField.of((Circle(np.array([5.0, 0.0]), 1.0),))
     route = np.array([[0.0, 0.0], [3.0, 2.0], [7.0, 2.0], [10.0, 0.0]])
