@@ -18,7 +18,8 @@ shape, and monotone, so the ends bound it). Plus a small margin that absorbs the
 after every solve the excursion of the control points is measured and the plan refused beyond 1 mm.
 
 The QP keeps one sparsity pattern per problem shape (M, n, dim, faces per cell) and OSQP is set up
-once for it; every replan only pushes new values, built with vectorised index arithmetic.
+once for it; every replan only pushes new values, built with vectorised index arithmetic, and
+starts ADMM from the last plan resampled onto the new segment times.
 """
 
 from __future__ import annotations
@@ -30,7 +31,13 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.bezier import derivative_matrix, jerk_cost_matrix, third_difference_cost_matrix
+from companion.bezier import (
+    derivative_matrix,
+    interpolation_matrix,
+    jerk_cost_matrix,
+    piecewise_positions,
+    third_difference_cost_matrix,
+)
 from companion.config import ScenarioConfig
 from companion.corridor import Corridor, build_corridor
 from companion.errors import PlanningError
@@ -63,7 +70,14 @@ PROFILE_ACCEL = 0.25  # and speeds up / slows down at this fraction of the accel
 # pushes far along the current velocity — across a narrow cell when the route turns; a short
 # first segment fixes that. Longer durations lower speeds, accelerations and jerks.
 RETRIES = ((None, 1.0), (0.3, 1.0), (0.3, 1.4), (0.12, 1.0), (None, 1.4), (0.3, 2.0))
-FRESH_ROUTE_EVERY = 5  # replans between full roadmap searches
+FRESH_ROUTE_EVERY = 5
+# Hodograph orders (2: acceleration, 3: jerk) whose limits the first solve of a replan leaves out:
+# minimising jerk keeps them far from their limits (on the benchmark's replans no acceleration
+# point came within 5 % of its limit, jerk points in 9 % of the paper replans and none in 3-D),
+# and their rows were a fifth of the QP's. The answer is checked against them (LIMIT_TOL,
+# relative) and solved again with every row if it breaks one.
+SCREENED = (2, 3)
+LIMIT_TOL = 1e-3  # replans between full roadmap searches
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,8 +115,13 @@ class TrajectoryQp:
     shrunk, delta_m >= alpha_ms + beta_ms d_k for each size sample s — one auxiliary per segment
     instead of repeating every corridor row per sample (3x fewer rows, far fewer ADMM
     iterations). Constraint blocks, in row order: boundary (start p, v, a; goal p, v, a), C3
-    joints, corridor (cell m, face r, control point j), shrink samples (m, s), velocity /
+    joints, corridor (cell m, face r, free control point j), shrink samples (m, s), velocity /
     acceleration / jerk hodographs, d bounds.
+
+    The equalities pin six control points (P_0..P_2 of the first segment by the start state, the
+    last three at the goal at rest): they get no corridor rows. The planner bounds d_k by them
+    instead, exactly (`Planner._pinned_size_limit`); that drops a third of the corridor rows on
+    the paper scenario (3 segments) and an eighth in 3-D (8), and every row costs ADMM time.
 
     The solver sees delta_m / `delta_scale`, which gives its column (one entry per corridor row
     of the cell) unit norm: unscaled, that dense column slowed ADMM (median iterations on the
@@ -111,14 +130,29 @@ class TrajectoryQp:
 
     SIZE_SAMPLES = 3  # zeta d_k, d_r at the segment start, d_r at the segment end
 
-    def __init__(self, segments: int, degree: int, dim: int, faces: int) -> None:
+    def __init__(
+        self,
+        segments: int,
+        degree: int,
+        dim: int,
+        faces: int,
+        hodographs: tuple[int, ...] = (1, 2, 3),
+    ) -> None:
+        if not set(hodographs) <= {1, 2, 3}:
+            raise ValueError(f"hodograph orders must be among 1, 2, 3, got {hodographs}")
         self.M, self.n, self.dim, self.R = segments, degree, dim, faces
+        self.hodographs = tuple(sorted(hodographs))
         M, n, D, R, S = segments, degree, dim, faces, self.SIZE_SAMPLES
         self.n_p = M * (n + 1) * D
         self.d_index = self.n_p
         self.delta_index = self.n_p + 1 + np.arange(M)
         self.delta_scale = 1.0 / np.sqrt(R * (n + 1))
         pid = np.arange(self.n_p).reshape(M, n + 1, D)
+        free = np.ones((M, n + 1), dtype=bool)  # control points not pinned by the equalities
+        free[0, :3] = False
+        free[-1, n - 2 :] = False
+        self.free_points = free
+        self._corr_mask = np.broadcast_to(free[:, None, :], (M, R, n + 1))
         rows: list[NDArray[np.int64]] = []
         cols: list[NDArray[np.int64]] = []
         row = 0
@@ -148,14 +182,14 @@ class TrajectoryQp:
                     row += 1
         self.n_joint = row - self.joint_start
         self.n_eq = row  # boundary and joint rows come first: the equality constraints
-        # corridor rows (m, r, j): dim entries of P[m, j] then delta_m
-        n_corr = M * R * (n + 1)
-        corr_rows = row + np.arange(n_corr).reshape(M, R, n + 1)
-        p_cols = np.broadcast_to(pid[:, None, :, :], (M, R, n + 1, D))
-        s_cols = np.broadcast_to(self.delta_index[:, None, None, None], (M, R, n + 1, 1))
+        # corridor rows (m, r, j) of the free points: dim entries of P[m, j] then delta_m
+        mask = self._corr_mask
+        n_corr = int(mask.sum())
+        p_cols = np.broadcast_to(pid[:, None, :, :], (M, R, n + 1, D))[mask]
+        s_cols = np.broadcast_to(self.delta_index[:, None, None], (M, R, n + 1))[mask]
         add(
-            np.repeat(corr_rows[..., None], D + 1, axis=-1),
-            np.concatenate([p_cols, s_cols], axis=-1),
+            np.repeat(row + np.arange(n_corr)[:, None], D + 1, axis=-1),
+            np.concatenate([p_cols, s_cols[:, None]], axis=-1),
         )
         row += n_corr
         # shrink samples (m, s): beta_ms d_k - delta_m <= -alpha_ms
@@ -171,7 +205,7 @@ class TrajectoryQp:
         # hodographs of order 1..3: control point i uses P[m, i..i+r]
         self.hodo_start = row
         self.hodo_blocks = []
-        for order in (1, 2, 3):
+        for order in self.hodographs:
             cnt = n + 1 - order
             r_idx = row + np.arange(M * cnt * D).reshape(M, cnt, D)
             js = np.arange(cnt)[:, None] + np.arange(order + 1)[None, :]  # (cnt, order+1)
@@ -258,6 +292,25 @@ class TrajectoryQp:
         p2 = 2 * p1 - p0 + a0 * T0**2 / (n * (n - 1))
         return np.stack([p0, p1, p2])
 
+    def hodograph_excess(
+        self,
+        P: NDArray[np.float64],
+        durations: NDArray[np.float64],
+        limits: tuple[float, float, float],
+        orders: tuple[int, ...],
+    ) -> float:
+        """Worst relative excess max(|h| / limit) - 1 over the hodograph control points h of the
+        given derivative orders of the control points P (M, n+1, dim): <= 0 when all are within
+        their limits. Segment 0's first 3 - order points, which the start state fixes, are left
+        out (the QP widens their bounds, see `values`)."""
+        worst = -np.inf
+        for order in orders:
+            h = np.einsum("ij,mjd->mid", self._unit_d[order], P) / durations[:, None, None] ** order
+            h = np.abs(h) / limits[order - 1]
+            h[0, : max(0, 3 - order)] = 0.0
+            worst = max(worst, float(h.max()) - 1.0)
+        return worst
+
     def values(
         self,
         durations: NDArray[np.float64],
@@ -290,12 +343,14 @@ class TrajectoryQp:
             parts.append((self._joint_vals / Tj**self._joint_pow).ravel())
         eq = np.concatenate([start[:3].ravel(), goal, np.zeros(2 * D), np.zeros(self.n_joint)])
         lo, hi = eq, eq
-        corr = np.empty((M, R, n + 1, D + 1))
-        corr[..., :D] = A[:, :, None, :]
+        mask = self._corr_mask
+        corr = np.empty((int(mask.sum()), D + 1))
+        corr[:, :D] = np.broadcast_to(A[:, :, None, :], (M, R, n + 1, D))[mask]
         # padding rows: 0 <= inf
-        corr[..., D] = np.where(b < INFINITY / 2, self.delta_scale, 0.0)[:, :, None]
+        real = np.where(b < INFINITY / 2, self.delta_scale, 0.0)
+        corr[:, D] = np.broadcast_to(real[:, :, None], (M, R, n + 1))[mask]
         parts.append(corr.ravel())
-        corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))
+        corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))[mask]
         shrink = np.stack([size_beta, np.full((M, S), -self.delta_scale)], axis=-1)
         parts.append(shrink.ravel())
         lo_arr = [lo, np.full(corr_u.size + M * S, -INFINITY)]
@@ -304,7 +359,8 @@ class TrajectoryQp:
         # those already exceed a limit (a conservative bound: the inherited state itself is
         # within limits), the bound is widened to them, or no plan could ever continue it.
         head = self.start_points(start, T[0])  # (3, dim)
-        for (order, _row, cnt), band, lim in zip(self.hodo_blocks, self._bands, limits):
+        for (order, _row, cnt), band in zip(self.hodo_blocks, self._bands, strict=True):
+            lim = limits[order - 1]
             vals = band[None, :, None, :] / (T[:, None, None, None] ** order)  # (M, cnt, 1, r+1)
             parts.append(np.broadcast_to(vals, (M, cnt, D, order + 1)).ravel())
             bound = np.full((M, cnt, D), lim)
@@ -426,8 +482,9 @@ class Planner:
         # box could ever hold the nominal formation, even in open space. The box is artificial
         # (obstacles are cut by their own faces), so it is inflated by at least zeta d_nom.
         self.inflation = max(pc.box_inflation_m, pc.zeta * f.d_nom_m + 2 * pc.margin_m)
-        self._solvers: dict[int, tuple[TrajectoryQp, QpSolver]] = {}
+        self._solvers: dict[tuple[int, bool], tuple[TrajectoryQp, QpSolver]] = {}
         self._last_route: NDArray[np.float64] | None = None
+        self._last_plan: tuple[PlanParams, float] | None = None  # its s(t) and d_k: a warm start
         if f.size_model == "polynomial":
             self._poly_duration = transition_duration(f.d_min_m, f.d_nom_m, f.size_rate_mps)
 
@@ -498,12 +555,18 @@ class Planner:
         beta = (v_nom - v_min) / (f.d_nom_m - f.d_min_m)
         return v_min - beta * f.d_min_m, beta
 
-    def _solver(self, faces: int) -> tuple[TrajectoryQp, QpSolver]:
-        faces = int(4 * np.ceil(faces / 4))  # few distinct shapes -> few OSQP set-ups
-        if faces not in self._solvers:
-            qp = TrajectoryQp(self.layout.segments, self.layout.degree, self.dim, faces)
-            self._solvers[faces] = (qp, QpSolver(qp.pattern))
-        return self._solvers[faces]
+    def _solver(self, faces: int, full: bool = False) -> tuple[TrajectoryQp, QpSolver]:
+        """The QP and its OSQP set-up for cells of up to `faces` faces: one per face count, as
+        padding rows cost ADMM time like real ones (rounding the count up to a multiple of 4 made
+        28 % of the corridor rows padding, against 12 %; a set-up costs ~2.5 ms, done ahead by
+        `warm_up`, and `_warm_start` does not depend on the solver's last solution). `full`: with
+        the rows of the SCREENED limits too."""
+        key = (faces, full)
+        if key not in self._solvers:
+            orders = (1, 2, 3) if full else tuple(sorted({1, 2, 3} - set(SCREENED)))
+            qp = TrajectoryQp(self.layout.segments, self.layout.degree, self.dim, faces, orders)
+            self._solvers[key] = (qp, QpSolver(qp.pattern))
+        return self._solvers[key]
 
     def warm_up(self) -> None:
         """Build the roadmap and set OSQP up for the problem shapes replans will most likely
@@ -513,9 +576,9 @@ class Planner:
         _ = self.roadmap, self.cost_to_go
         base = 2 * self.dim + 1  # box faces plus at least one cut
         most = 2 * self.dim + min(len(self.field.obstacles), 12)
-        for faces in range(base, max(base, most) + 1, 4):
-            qp, solver = self._solver(faces)
-            solver.prepare()
+        for faces in range(base, max(base, most) + 1):
+            for full in (False, True):
+                self._solver(faces, full)[1].prepare()
 
     def plan(
         self,
@@ -582,8 +645,13 @@ class Planner:
             alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)
             beta = np.stack([np.full(pc.segments, pc.zeta), beta_e[:-1], beta_e[1:]], axis=1)
             alpha = alpha + pc.margin_m
-            if why := self._fixed_points_misfit(qp, start, legs[-1], durations, A, b, alpha, beta):
-                last_error = PlanningError(why)  # no QP needed to know it is infeasible
+            d_top = min(f.d_nom_m, self._pinned_size_limit(
+                qp, start, legs[-1], durations, A, b, alpha - pc.margin_m, beta
+            ))  # fmt: skip
+            if d_top < f.d_min_m:  # no QP needed to know it is infeasible
+                last_error = PlanningError(
+                    "the start state or the local goal leaves its cell tightened for d_min"
+                )
                 continue
             # The QP works relative to the start point: small coordinates keep OSQP's relative
             # tolerances meaningful wherever the swarm is.
@@ -592,24 +660,25 @@ class Planner:
             rel_start[0] = 0.0
             real = b < INFINITY / 2
             rel_b = np.where(real, b - np.einsum("mrd,d->mr", A, origin), b)
+            problem = (
+                durations, rel_start, legs[-1] - origin, A, rel_b, alpha, beta, limits,
+                (f.d_min_m, d_top), f.d_nom_m, pc.jerk_weight, pc.size_weight,
+                pc.jerk_cost == "exact",
+            )  # fmt: skip
+            x0 = self._warm_start(qp, legs, ends, origin, alpha, beta, d_top)
             try:
-                values = qp.values(
-                    durations, rel_start, legs[-1] - origin, A, rel_b, alpha, beta, limits,
-                    (f.d_min_m, f.d_nom_m), f.d_nom_m, pc.jerk_weight, pc.size_weight,
-                    pc.jerk_cost == "exact",
-                )  # fmt: skip
-                res = solver.solve(*values)
-                a_vals, eq_target = values[2], values[3][: qp.n_eq]
-                qp_ms += res.solve_ms
-                iterations += res.iterations
-                x = qp.exact_equalities(res.x, a_vals, eq_target)
-                P, d_k, excursion = self._read(x, qp, origin, A, b, alpha - pc.margin_m, beta)
-                if excursion > MAX_EXCURSION_M:
-                    res = solver.refine()
-                    qp_ms += res.solve_ms
-                    iterations += res.iterations
-                    x = qp.exact_equalities(res.x, a_vals, eq_target)
-                    P, d_k, excursion = self._read(x, qp, origin, A, b, alpha - pc.margin_m, beta)
+                # First without the rows of the limits that are rarely reached (SCREENED); if the
+                # answer breaks one, again with every row, from where the first solve ended.
+                for full in (False, True):
+                    qp, solver = self._solver(qp.R, full)
+                    x0, P, d_k, excursion, ms, its = self._solve(
+                        qp, solver, qp.values(*problem), x0, origin, A, b,
+                        alpha - pc.margin_m, beta, d_top,
+                    )  # fmt: skip
+                    qp_ms += ms
+                    iterations += its
+                    if full or qp.hodograph_excess(P, durations, limits, SCREENED) <= LIMIT_TOL:
+                        break
             except PlanningError as exc:
                 last_error = exc
                 continue
@@ -619,6 +688,7 @@ class Planner:
                 )
                 continue
             params = PlanParams(replan, t0, durations, P, self._next_size(size, t0, d_k))
+            self._last_plan = (params, d_k)
             t_end = time.perf_counter()
             stats = PlanStats(
                 path_ms=(t_path - t_begin) * 1e3,
@@ -636,13 +706,79 @@ class Planner:
                 path,
                 d_k,
                 legs[-1],
-                bool(np.allclose(legs[-1], self.goal)),
+                bool(np.abs(legs[-1] - self.goal).max() < 1e-9),
                 stats,
             )
         raise PlanningError(
             f"replan {replan} at t={t0:.2f}s infeasible after {pc.max_retries} retries "
             f"(shorter first segment, longer durations): {last_error}"
         )
+
+    def _warm_start(
+        self,
+        qp: TrajectoryQp,
+        legs: NDArray[np.float64],
+        ends: NDArray[np.float64],
+        origin: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+        d_top: float,
+    ) -> NDArray[np.float64]:
+        """Where ADMM starts: the last certified plan resampled onto this replan's segment times
+        (the new plan takes over from it, and mostly follows it), with its d_k; before any plan,
+        control points spread evenly along the legs at d_nom. (d at most d_top.)
+
+        On a fixed corpus of the benchmark's 3-D QPs this took 17 % fewer ADMM iterations in all
+        (median 200 -> 150) than starting from the solver's last solution, which lies at other
+        times and relative to another origin."""
+        n = qp.n
+        tau = np.linspace(0.0, 1.0, n + 1)
+        if self._last_plan is None:
+            d = self.cfg.formation.d_nom_m
+            P = legs[:-1, None, :] + tau[None, :, None] * np.diff(legs, axis=0)[:, None, :]
+        else:
+            last, d = self._last_plan
+            times = ends[:-1, None] + tau[None, :] * np.diff(ends)[:, None]  # (M, n+1)
+            samples = piecewise_positions(
+                last.control_points, last.durations, last.t0, times.ravel()
+            ).reshape(qp.M, n + 1, qp.dim)
+            P = np.einsum("jk,mkd->mjd", interpolation_matrix(n), samples)
+        x = np.empty(qp.pattern.n)
+        x[: qp.n_p] = (P - origin).ravel()
+        d = min(d, d_top)
+        x[qp.d_index] = d
+        x[qp.delta_index] = (alpha + beta * d).max(axis=1) / qp.delta_scale
+        return x
+
+    def _solve(
+        self,
+        qp: TrajectoryQp,
+        solver: QpSolver,
+        values: tuple[NDArray[np.float64], ...],
+        x0: NDArray[np.float64],
+        origin: NDArray[np.float64],
+        A: NDArray[np.float64],
+        b: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+        d_top: float,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float, float, int]:
+        """One QP solve with the equalities made exact and the result measured (`_read`); when
+        it leaves a tightened cell by more than MAX_EXCURSION_M, `refine` once. Returns the
+        solver's x, P, d_k, the excursion, the solve time (ms) and ADMM iterations."""
+        a_vals, eq_target = values[2], values[3][: qp.n_eq]
+        res = solver.solve(*values, x0=x0)
+        ms, its = res.solve_ms, res.iterations
+        P, d_k, excursion = self._read(
+            qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, A, b, alpha, beta, d_top
+        )
+        if excursion > MAX_EXCURSION_M:
+            res = solver.refine()
+            ms, its = ms + res.solve_ms, its + res.iterations
+            P, d_k, excursion = self._read(
+                qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, A, b, alpha, beta, d_top
+            )
+        return res.x, P, d_k, excursion, ms, its
 
     def _read(
         self,
@@ -653,14 +789,17 @@ class Planner:
         b: NDArray[np.float64],
         alpha: NDArray[np.float64],
         beta: NDArray[np.float64],
+        d_top: float,
     ) -> tuple[NDArray[np.float64], float, float]:
-        """Control points (absolute), d_k and the worst excursion of a QP solution."""
-        f = self.cfg.formation
+        """Control points (absolute), d_k and the worst excursion of a QP solution.
+
+        d_k is clipped to [d_min, d_top] (d_top: d_nom or the pinned points' limit), which the
+        solver meets only to its tolerance; a smaller d_k only widens the tightened cells."""
         P = x[: qp.n_p].reshape(self.layout.control_points_shape) + origin
-        d_k = float(np.clip(x[qp.d_index], f.d_min_m, f.d_nom_m))
+        d_k = float(np.clip(x[qp.d_index], self.cfg.formation.d_min_m, d_top))
         return P, d_k, self._excursion(P, A, b, alpha, beta, d_k)
 
-    def _fixed_points_misfit(
+    def _pinned_size_limit(
         self,
         qp: TrajectoryQp,
         start: NDArray[np.float64],
@@ -670,27 +809,28 @@ class Planner:
         b: NDArray[np.float64],
         alpha: NDArray[np.float64],
         beta: NDArray[np.float64],
-    ) -> str | None:
-        """Why the QP cannot be solved, judged from the control points that the equalities fix
-        (P_0..P_2 of the first segment by the start state, the last three at the local goal), or
-        None.
+    ) -> float:
+        """The largest d_k at which the control points the equalities pin (P_0..P_2 of the first
+        segment by the start state, the last three at the local goal) lie in their cells
+        tightened by every size sample, alpha + beta d_k; -inf if no size fits them.
 
-        Those points must fit their cells shrunk by the smallest shrink the QP allows (every size
-        sample at d_min, beta >= 0, plus the margin), to within what the solver's tolerance can
-        hide (half the margin, at least the 1 mm certificate). An attempt that fails this is
-        skipped: OSQP needed 1,000-4,000 iterations to give up on such problems. (`alpha`
-        includes the margin.)
+        These points are exact, not a solver's answer, so no margin applies (`alpha` excludes it).
+        The QP has no corridor rows for them: d_k <= this limit replaces those rows exactly,
+        since a smaller d_k only widens every tightened cell (beta >= 0). A limit below d_min also
+        tells an attempt that no QP can solve, before any solve (OSQP needed 1,000-4,000
+        iterations to give up on such problems).
         """
-        least = (alpha + beta * self.cfg.formation.d_min_m).max(axis=1)
-        slack = max(0.5 * self.cfg.planner.margin_m, MAX_EXCURSION_M)
+        limit = np.inf
         real = b < INFINITY / 2
         for m, points in ((0, qp.start_points(start, float(durations[0]))), (-1, goal[None])):
-            over = points @ A[m].T - (b[m] - least[m])
-            worst = float(np.max(np.where(real[m], over, -np.inf)))
-            if worst > slack:
-                which = "start state" if m == 0 else "local goal"
-                return f"the {which} leaves its tightened cell by {worst:.3f} m before any solve"
-        return None
+            slack = b[m][:, None] - A[m] @ points.T  # (faces, points)
+            room = float(slack[real[m]].min())
+            for a_s, b_s in zip(alpha[m], beta[m], strict=True):
+                if b_s > 1e-12:
+                    limit = min(limit, (room - a_s) / b_s)
+                elif a_s > room + 1e-12:
+                    return -np.inf
+        return limit
 
     @staticmethod
     def _padded(corridor: Corridor, faces: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

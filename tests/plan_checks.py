@@ -46,6 +46,15 @@ def check_plan(planner: Planner, plan: Plan, start: np.ndarray) -> None:
             assert planner.field.clearance(followers).min() > 0.0
         t_start += seg.duration
     assert cfg.formation.d_min_m - 1e-9 <= plan.d_k <= cfg.formation.d_nom_m + 1e-9
+    # speed, acceleration and jerk limits on the hodograph control points (to the solver's
+    # tolerance), except the first points of segment 0, which the start state fixes
+    limits = (planner.speed, cfg.planner.max_acc_mps2, cfg.planner.max_jerk_mps3)
+    for m, seg in enumerate(traj.segments):
+        for order, lim in enumerate(limits, start=1):
+            h = np.abs(seg.hodograph(order))
+            if m == 0:
+                h = h[max(0, 3 - order) :]
+            assert h.max() <= lim * 1.01 + 1e-6, (m, order, h.max(), lim)
 
 
 def fly(planner: Planner, replans: int, start_xy) -> tuple[list[Plan], int]:

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from companion.bezier import BezierSegment
 from companion.config import ScenarioConfig, parse, to_table
 from companion.errors import PlanningError
-from companion.planner import MAX_EXCURSION_M, Planner, TrajectoryQp
+from companion.planner import MAX_EXCURSION_M, SCREENED, Planner, TrajectoryQp
 from tests.plan_checks import check_plan, fly
 
 
@@ -91,3 +92,65 @@ def test_exact_equalities_is_the_least_norm_projection(segments, degree, dim) ->
     out = qp.exact_equalities(x, a_values, target)
     np.testing.assert_allclose(out, dense, atol=1e-9)
     np.testing.assert_allclose(E @ out[: qp.n_p], target, atol=1e-9)
+
+
+def test_hodograph_excess_matches_the_segments_hodographs() -> None:
+    rng = np.random.default_rng(3)
+    qp = TrajectoryQp(4, 5, 3, faces=8)
+    P, T = rng.normal(size=(4, 6, 3)), rng.uniform(0.5, 2.0, 4)
+    limits = (1.5, 2.0, 6.0)
+    for orders in [(1,), (2, 3), (1, 2, 3)]:
+        worst = -np.inf
+        for m in range(4):
+            for r in orders:
+                h = np.abs(BezierSegment(P[m], T[m]).hodograph(r)) / limits[r - 1]
+                if m == 0:
+                    h = h[max(0, 3 - r) :]  # fixed by the start state: not judged
+                worst = max(worst, h.max() - 1.0)
+        assert qp.hodograph_excess(P, T, limits, orders) == pytest.approx(worst, abs=1e-12)
+
+
+def test_pinned_size_limit_is_where_the_pinned_points_touch_their_cells(paper_planner) -> None:
+    """The bound on d_k that replaces the pinned control points' corridor rows is exact."""
+    rng = np.random.default_rng(11)
+    qp = TrajectoryQp(3, 5, 2, faces=5)
+    A = rng.normal(size=(3, 5, 2))
+    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    b = rng.uniform(1.0, 2.0, (3, 5))
+    b[:, -1] = 1e30  # a padding row never binds
+    A[:, -1] = 0.0
+    start = np.array([[0.1, -0.2], [0.3, 0.2], [0.1, 0.0]])
+    goal, durations = np.array([0.2, 0.1]), np.array([1.0, 1.2, 0.9])
+    alpha, beta = rng.uniform(0, 0.1, (3, 3)), rng.uniform(0.2, 1.1, (3, 3))
+    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, A, b, alpha, beta)
+
+    def worst(d: float) -> float:
+        shrink = (alpha + beta * d).max(axis=1)
+        pinned = [(0, qp.start_points(start, durations[0])), (2, goal[None])]
+        return max(float((p @ A[m, :-1].T - (b[m, :-1] - shrink[m])).max()) for m, p in pinned)
+
+    assert 0.0 < limit < 5.0
+    assert worst(limit) == pytest.approx(0.0, abs=1e-9)
+    assert worst(limit + 1e-6) > 0.0
+    b[0, 0] = A[0, 0] @ start[0] + alpha[0].max() - 1e-3  # no size fits: beyond even d = 0
+    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, A, b, alpha, beta)
+    assert limit < 0.0
+
+
+def test_limits_left_out_of_the_first_solve_still_hold(paper_config, monkeypatch) -> None:
+    """Tight acceleration and jerk limits: the screened first solve breaks them, and the plan
+    handed out is the full QP's, within every limit (check_plan)."""
+    table = to_table(paper_config)
+    table["planner"].update(max_acc_mps2=0.4, max_jerk_mps3=0.5)
+    planner = Planner(parse(table))
+    full = []
+    solve = Planner._solve
+    monkeypatch.setattr(
+        Planner,
+        "_solve",
+        lambda self, qp, *a: full.append(qp.hodographs == (1, 2, 3)) or solve(self, qp, *a),
+    )
+    assert set(SCREENED) == {2, 3}
+    plans, refused = fly(planner, 6, paper_config.swarm.start)
+    assert any(full) and not all(full)
+    assert len(plans) >= 4
