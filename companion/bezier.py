@@ -26,7 +26,7 @@ from math import comb, factorial
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.arrays import frozen_array
+from companion.arrays import clamp, frozen_array
 
 # Local times up to this far (relative to the duration) outside [0, duration] are rounding,
 # not caller errors: a trajectory computes local times by subtraction.
@@ -163,9 +163,9 @@ def piecewise_positions(
     P = np.asarray(control_points, dtype=np.float64)
     T = np.asarray(durations, dtype=np.float64)
     starts = t0 + np.concatenate([[0.0], np.cumsum(T)[:-1]])
-    tc = np.clip(np.asarray(t, dtype=np.float64), t0, starts[-1] + T[-1])
+    tc = clamp(np.asarray(t, dtype=np.float64), t0, starts[-1] + T[-1])
     idx = np.searchsorted(starts[1:], tc, side="right")
-    tau = np.clip((tc - starts[idx]) / T[idx], 0.0, 1.0)
+    tau = clamp((tc - starts[idx]) / T[idx], 0.0, 1.0)
     return np.einsum("kj,kjd->kd", bernstein(P.shape[1] - 1, tau), P[idx])
 
 
@@ -272,7 +272,7 @@ class BezierSegment:
             raise ValueError(f"t must lie in [0, {self.duration}], got {t}")
         if order > self.degree:
             return np.zeros((*t_arr.shape, self.dim))
-        tau = np.clip(tau, 0.0, 1.0)
+        tau = clamp(tau, 0.0, 1.0)
         return _powers(tau, self.degree) @ self._coeffs[order]
 
     def derivatives(self, t: float, max_order: int = 4) -> NDArray[np.float64]:
@@ -350,9 +350,9 @@ class BezierTrajectory:
 
     def _locate(self, t: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
         """Segment index and tau in [0, 1] for absolute times (clamped to the span)."""
-        tc = np.clip(t, self.t0, self.t_end)
+        tc = clamp(t, self.t0, self.t_end)
         idx = np.searchsorted(self._starts[1:], tc, side="right")
-        tau = np.clip((tc - self._starts[idx]) / self._durations[idx], 0.0, 1.0)
+        tau = clamp((tc - self._starts[idx]) / self._durations[idx], 0.0, 1.0)
         return idx, tau
 
     def eval(self, t: ArrayLike, order: int = 0) -> NDArray[np.float64]:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.arrays import frozen_array
+from companion.arrays import clamp, frozen_array
 from companion.obstacles import Circle, Ground, Obstacle, ObstacleField, Sphere, min_along
 
 
@@ -89,7 +89,7 @@ def _closest_pair(
         k = ob.center.shape[0]  # a circle is a vertical prism: only (x, y) count
         abk = ab[:k]
         dk = float(abk @ abk)
-        s = 0.0 if dk < 1e-18 else float(np.clip((ob.center - a[:k]) @ abk / dk, 0.0, 1.0))
+        s = 0.0 if dk < 1e-18 else float(clamp((ob.center - a[:k]) @ abk / dk, 0.0, 1.0))
         p = a + s * ab
         return p, ob.closest_point(p[None, :])[0]
     if isinstance(ob, Ground):  # the segment's lowest end touches first
@@ -98,7 +98,7 @@ def _closest_pair(
     p = 0.5 * (a + b)
     q = ob.closest_point(p[None, :])[0]
     for _ in range(60):
-        s = 0.0 if denom < 1e-18 else float(np.clip((q - a) @ ab / denom, 0.0, 1.0))
+        s = 0.0 if denom < 1e-18 else float(clamp((q - a) @ ab / denom, 0.0, 1.0))
         p_new = a + s * ab
         q = ob.closest_point(p_new[None, :])[0]
         if np.linalg.norm(p_new - p) < 1e-9:
@@ -147,7 +147,7 @@ class _Balls:
         ab = (b - a)[:, None, :]
         abk = ab * self.axes  # (L, B, dim)
         dk = (abk * abk).sum(-1)
-        s = np.clip(((self.centers - a[:, None, :]) * abk).sum(-1) / np.maximum(dk, 1e-18), 0, 1)
+        s = clamp(((self.centers - a[:, None, :]) * abk).sum(-1) / np.maximum(dk, 1e-18), 0, 1)
         s = np.where(dk < 1e-18, 0.0, s)
         p = a[:, None, :] + s[..., None] * ab
         diff = (p - self.centers) * self.axes
@@ -173,7 +173,7 @@ def _ball_pair(
     """Closest points between [a, b] and one ball over the first k axes."""
     ab = b - a
     dk = float(ab[:k] @ ab[:k])
-    s = 0.0 if dk < 1e-18 else float(np.clip((c[:k] - a[:k]) @ ab[:k] / dk, 0.0, 1.0))
+    s = 0.0 if dk < 1e-18 else float(clamp((c[:k] - a[:k]) @ ab[:k] / dk, 0.0, 1.0))
     p = a + s * ab
     diff = p[:k] - c[:k]
     q = p.copy()

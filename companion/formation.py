@@ -25,7 +25,7 @@ from math import factorial
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.arrays import frozen_array
+from companion.arrays import clamp, frozen_array
 from companion.bezier import polynomial_derivative_matrices
 
 POLY_DEGREE = 9  # 10 coefficients: five boundary conditions at each end
@@ -224,7 +224,7 @@ class PolynomialSizeTransition:
         t_arr = np.asarray(t, dtype=np.float64)
         out = np.zeros(t_arr.shape)
         if order <= POLY_DEGREE:
-            u = np.clip((t_arr - self.t_start) / self.duration, 0.0, 1.0)
+            u = clamp((t_arr - self.t_start) / self.duration, 0.0, 1.0)
             poly = self._w[order] @ self.coefficients  # power coefficients of q^(order)
             out = np.polynomial.polynomial.polyval(u, poly) / self.duration**order
             if order > 0:

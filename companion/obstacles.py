@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.arrays import frozen_array
+from companion.arrays import clamp, frozen_array
 
 if TYPE_CHECKING:
     from companion.config import ScenarioConfig
@@ -43,7 +43,7 @@ def _box_distance(
     q: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Signed distance to an axis-aligned box and the closest boundary point."""
-    clamped = np.clip(q, lo, hi)
+    clamped = clamp(q, lo, hi)
     outside = np.linalg.norm(q - clamped, axis=1)
     # Inside: distance to the nearest face, and the closest point is on that face.
     to_lo, to_hi = q - lo, hi - q
@@ -147,7 +147,7 @@ class Cylinder:
         outside = np.hypot(np.maximum(d_r, 0.0), np.maximum(d_z, 0.0))
         dist = np.where((d_r <= 0) & (d_z <= 0), np.maximum(d_r, d_z), outside)
         xy_disc = np.where((d_r > 0)[:, None], c_xy, p[:, :2])  # clamp onto the disc
-        z_clamped = np.clip(p[:, 2], self.z_top, self.z_bottom)
+        z_clamped = clamp(p[:, 2], self.z_top, self.z_bottom)
         inside = (d_r <= 0) & (d_z <= 0)
         side_nearer = d_r > d_z  # inside: leave through the side or through a cap
         mid = 0.5 * (self.z_top + self.z_bottom)
@@ -313,6 +313,7 @@ class ObstacleField:
     ball_c: NDArray[np.float64]  # (C + S, D)
     ball_r: NDArray[np.float64]  # (C + S,)
     ball_axes: NDArray[np.bool_]  # (C + S, D)
+    ball_mask: NDArray[np.float64] | None  # ball_axes as 0/1, or None when every axis counts
 
     @classmethod
     def of(cls, obstacles: tuple[Obstacle, ...]) -> ObstacleField:
@@ -347,6 +348,7 @@ class ObstacleField:
             ball_c,
             np.array([o.radius for o in circles] + [o.radius for o in spheres]),
             ball_axes.reshape(-1, axes),
+            None if ball_axes.all() else ball_axes.reshape(-1, axes).astype(np.float64),
         )
 
     def clearance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -354,8 +356,7 @@ class ObstacleField:
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
         out = np.full(len(p), np.inf)
         if len(self.ball_r):
-            k = self.ball_c.shape[1]
-            diff = (p[:, None, :k] - self.ball_c) * self.ball_axes  # (K, B, k)
+            diff = _ball_offsets(self, p)  # (K, B, k)
             out = (np.sqrt((diff * diff).sum(-1)) - self.ball_r).min(axis=1)
         for stack in self.boxes:
             out = np.minimum(out, stack.sdf(p).min(axis=1))
@@ -371,17 +372,20 @@ class ObstacleField:
         """Minimum clearance along each segment a[k] -> b[k], (K,): exact below `cap`; values
         at or above `cap` are only guaranteed to be at least `cap` (saves work far from
         obstacles when the caller only compares against thresholds up to `cap`)."""
-        a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
+        a = np.atleast_2d(np.asarray(a, dtype=np.float64))
+        b = np.atleast_2d(np.asarray(b, dtype=np.float64))
         out = np.full(len(a), np.inf)
         if len(self.ball_r):
             k = self.ball_c.shape[1]
             out = _segment_ball_clearance(
-                a[:, :k], b[:, :k], self.ball_c, self.ball_r, self.ball_axes
+                a[:, :k], b[:, :k], self.ball_c, self.ball_r, self.ball_mask
             )
         # 1-Lipschitz: clearance >= sdf(mid) - half length; only segments where that bound
         # falls below `cap` need the exact minimum (callers compare against thresholds <= cap)
         if len(self.ground):  # linear along the segment: the lower end decides
             out = np.minimum(out, self.ground.min() - np.maximum(a[:, 2], b[:, 2]))
+        if not (self.boxes or self.others):
+            return out
         half = 0.5 * np.linalg.norm(b - a, axis=1)
         mid = 0.5 * (a + b)
         for stack in self.boxes:
@@ -436,16 +440,26 @@ def _segment_ball_clearance(
     b: NDArray[np.float64],
     centers: NDArray[np.float64],
     radii: NDArray[np.float64],
-    axes: NDArray[np.bool_],
+    mask: NDArray[np.float64] | None,
 ) -> NDArray[np.float64]:
     """Exact min over each segment of the distance to the balls' surfaces, (K,), each ball
-    measured over its own `axes` (B, k)."""
-    ab = (b - a)[:, None, :] * axes  # (K, B, k)
-    ac = (centers[None, :, :] - a[:, None, :]) * axes
+    measured over the axes its row of `mask` (B, k) keeps (None: all)."""
+    ab = (b - a)[:, None, :]  # (K, 1, k): one direction per segment unless masked
+    ac = centers[None, :, :] - a[:, None, :]  # (K, B, k)
+    if mask is not None:
+        ab, ac = ab * mask, ac * mask
     denom = np.maximum((ab * ab).sum(-1), 1e-18)
-    s = np.clip((ac * ab).sum(-1) / denom, 0.0, 1.0)  # (K, B)
+    s = clamp((ac * ab).sum(-1) / denom, 0.0, 1.0)  # (K, B)
     closest = s[..., None] * ab - ac
     return (np.sqrt((closest * closest).sum(-1)) - radii[None, :]).min(axis=1)
+
+
+def _ball_offsets(field: ObstacleField, p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """p - centre for every point and ball over the axes the ball counts, (K, B, k)."""
+    diff = p[:, None, : field.ball_c.shape[1]] - field.ball_c
+    if field.ball_mask is not None:
+        diff *= field.ball_mask
+    return diff
 
 
 def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -466,7 +480,7 @@ def clearance_gradient(field: ObstacleField, points: NDArray[np.float64]) -> NDA
     grad = np.zeros_like(p)
     if len(field.ball_r):
         k = field.ball_c.shape[1]
-        diff = (p[:, None, :k] - field.ball_c) * field.ball_axes  # (K, B, k)
+        diff = _ball_offsets(field, p)  # (K, B, k)
         dist = np.sqrt((diff * diff).sum(-1))
         near = np.argmin(dist - field.ball_r, axis=1)
         best = dist[rows, near] - field.ball_r[near]

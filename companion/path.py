@@ -18,6 +18,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from companion.arrays import clamp
 from companion.errors import PlanningError
 from companion.obstacles import ObstacleField, clearance_gradient
 
@@ -103,7 +104,7 @@ class Roadmap:
 def _clearance_penalty(clearance: NDArray[np.float64], preferred: float) -> NDArray[np.float64]:
     """Cost multiplier in [1, 2]: a passage narrower than preferred costs up to 2x, so a small
     detour through a wide passage wins, a long one does not."""
-    shortfall = np.clip((preferred - clearance) / preferred, 0.0, 1.0)
+    shortfall = clamp((preferred - clearance) / preferred, 0.0, 1.0)
     return 1.0 + shortfall
 
 

@@ -796,7 +796,7 @@ class Planner:
         d_k is clipped to [d_min, d_top] (d_top: d_nom or the pinned points' limit), which the
         solver meets only to its tolerance; a smaller d_k only widens the tightened cells."""
         P = x[: qp.n_p].reshape(self.layout.control_points_shape) + origin
-        d_k = float(np.clip(x[qp.d_index], self.cfg.formation.d_min_m, d_top))
+        d_k = min(max(float(x[qp.d_index]), self.cfg.formation.d_min_m), d_top)
         return P, d_k, self._excursion(P, A, b, alpha, beta, d_k)
 
     def _pinned_size_limit(
