@@ -36,6 +36,16 @@ class Polytope:
             self, "b", frozen_array(np.asarray(self.b, float) / norms, (A.shape[0],))
         )
 
+    @classmethod
+    def _of_unit(cls, A: NDArray[np.float64], b: NDArray[np.float64]) -> Polytope:
+        """A polytope from rows that are unit normals already (box faces, tangent planes, a
+        shrunk cell's): without __post_init__'s checks and normalisation (16 -> 1.4 us a cell;
+        a replan builds 6-16)."""
+        out = object.__new__(cls)
+        object.__setattr__(out, "A", A if not A.flags.writeable else frozen_array(A))
+        object.__setattr__(out, "b", frozen_array(b))
+        return out
+
     @property
     def dim(self) -> int:
         return int(self.A.shape[1])
@@ -49,12 +59,7 @@ class Polytope:
 
     def shrunk(self, delta: float) -> Polytope:
         """Every face moved inward by `delta` metres (eq. 14 with unit normals)."""
-        # The rows are unit normals already: skip __post_init__'s checks and normalisation
-        # (16 -> 1.4 us a cell).
-        out = object.__new__(Polytope)
-        object.__setattr__(out, "A", self.A)
-        object.__setattr__(out, "b", frozen_array(self.b - float(delta)))
-        return out
+        return Polytope._of_unit(self.A, self.b - float(delta))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -292,7 +297,7 @@ def _cut(
         count += 1
         if n_balls:
             ball_gone |= balls.support(normal[None])[0] >= rhs
-    return Polytope(rows[:count], rhss[:count])
+    return Polytope._of_unit(rows[:count], rhss[:count])  # box faces and tangents: unit rows
 
 
 def _tangent(

@@ -282,13 +282,14 @@ def optimize_waypoints(
         return ws * (L2 @ x + const), wc * np.maximum(0.0, safe_distance - field.clearance(x))
 
     def cost(r_s: NDArray[np.float64], r_c: NDArray[np.float64]) -> float:
-        return float(np.sum(r_s**2) + np.sum(r_c**2))
+        return float(np.vdot(r_s, r_s) + r_c @ r_c)
 
     x = w[1:-1].copy()
     r_s, r_c = residuals(x)
     f_x, mu = cost(r_s, r_c), 1e-3
     smooth_normal = np.kron(ws**2 * (L2.T @ L2), np.eye(dim))
     diag = np.arange(n_inner * dim)
+    eye = np.eye(n_inner * dim)
     blocks = (diag // dim * dim)[:, None] + np.arange(dim)[None, :]  # block-diagonal columns
     linearised = False
     for _ in range(iterations):
@@ -299,8 +300,7 @@ def optimize_waypoints(
             JtJ[diag[:, None], blocks] += np.einsum("ik,il->ikl", Jc, Jc).reshape(-1, dim)
             Jtr = ws * (L2.T @ r_s).ravel() + (Jc * r_c[:, None]).ravel()
             linearised = True
-        damped = JtJ.copy()
-        damped[diag, diag] += mu
+        damped = JtJ + mu * eye
         step = np.linalg.solve(damped, -Jtr).reshape(n_inner, dim)
         r_s_new, r_c_new = residuals(x + step)
         f_new = cost(r_s_new, r_c_new)
