@@ -19,7 +19,10 @@ after every solve the excursion of the control points is measured and the plan r
 
 The QP keeps one sparsity pattern per problem shape (M, n, dim, faces per cell) and OSQP is set up
 once for it; every replan only pushes new values, built with vectorised index arithmetic, and
-starts ADMM from the last plan resampled onto the new segment times.
+starts ADMM from the last plan resampled onto the new segment times. Two constraint families are
+met without rows of their own, each exactly: the control points the start state and the goal pin
+bound d_k in closed form, and the acceleration and jerk limits are checked after a first solve
+without them (solved again with them when broken).
 """
 
 from __future__ import annotations
