@@ -108,6 +108,63 @@ class Plan:
     stats: PlanStats
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class TightenedCells:
+    """One attempt's corridor as the QP sees it: the cells padded to R faces, A (M, R, dim) and
+    b (M, R) (zero rows with b = +inf are padding), and cell m shrunk by
+    max_s alpha[m, s] + beta[m, s] d_k over the size samples s (eq. 14; no solver margin)."""
+
+    A: NDArray[np.float64]
+    b: NDArray[np.float64]
+    alpha: NDArray[np.float64]  # (M, S)
+    beta: NDArray[np.float64]  # (M, S), >= 0: a smaller d_k only widens a cell
+
+    @classmethod
+    def of(
+        cls,
+        corridor: Corridor,
+        faces: int,
+        alpha: NDArray[np.float64],
+        beta: NDArray[np.float64],
+    ) -> TightenedCells:
+        M, dim = len(corridor.polytopes), corridor.polytopes[0].dim
+        A = np.zeros((M, faces, dim))
+        b = np.full((M, faces), INFINITY)
+        for m, cell in enumerate(corridor.polytopes):
+            k = cell.A.shape[0]
+            A[m, :k], b[m, :k] = cell.A, cell.b
+        return cls(A, b, alpha, beta)
+
+    @property
+    def real(self) -> NDArray[np.bool_]:
+        """(M, R): the faces that are not padding."""
+        return self.b < INFINITY / 2
+
+    def shrink(self, d_k: float) -> NDArray[np.float64]:
+        """(M,): how far each cell is shrunk for size d_k."""
+        return (self.alpha + self.beta * d_k).max(axis=1)
+
+    def excursion(self, P: NDArray[np.float64], d_k: float) -> float:
+        """Worst amount by which a control point of P (M, n+1, dim) leaves its cell shrunk for
+        d_k (<= 0: all inside)."""
+        over = (
+            np.einsum("mrd,mjd->mrj", self.A, P) - (self.b - self.shrink(d_k)[:, None])[..., None]
+        )
+        return float(np.max(np.where(self.real[:, :, None], over, -np.inf)))
+
+    def size_limit(self, m: int, points: NDArray[np.float64]) -> float:
+        """The largest d_k at which `points` (K, dim) lie in cell m shrunk for d_k; -inf if they
+        do not at any size."""
+        room = float((self.b[m][:, None] - self.A[m] @ points.T)[self.real[m]].min())
+        limit = np.inf
+        for a_s, b_s in zip(self.alpha[m], self.beta[m], strict=True):
+            if b_s > 1e-12:
+                limit = min(limit, (room - a_s) / b_s)
+            elif a_s > room + 1e-12:
+                return -np.inf
+        return limit
+
+
 # --- the QP's fixed structure ------------------------------------------------------------------
 
 
@@ -637,7 +694,6 @@ class Planner:
                 )
                 continue
             qp, solver = self._solver(corridor.max_faces)
-            A, b = self._padded(corridor, qp.R)
             lengths = np.linalg.norm(np.diff(legs, axis=0), axis=1)
             durations = stretch * allocate_durations(
                 lengths, float(np.linalg.norm(start[1])), CRUISE * self.speed,
@@ -647,10 +703,8 @@ class Planner:
             alpha_e, beta_e = self._size_affine(size, t0, ends)
             alpha = np.stack([np.zeros(pc.segments), alpha_e[:-1], alpha_e[1:]], axis=1)
             beta = np.stack([np.full(pc.segments, pc.zeta), beta_e[:-1], beta_e[1:]], axis=1)
-            alpha = alpha + pc.margin_m
-            d_top = min(f.d_nom_m, self._pinned_size_limit(
-                qp, start, legs[-1], durations, A, b, alpha - pc.margin_m, beta
-            ))  # fmt: skip
+            cells = TightenedCells.of(corridor, qp.R, alpha, beta)
+            d_top = min(f.d_nom_m, self._pinned_size_limit(qp, start, legs[-1], durations, cells))
             if d_top < f.d_min_m:  # no QP needed to know it is infeasible
                 last_error = PlanningError(
                     "the start state or the local goal leaves its cell tightened for d_min"
@@ -661,23 +715,22 @@ class Planner:
             origin = start[0]
             rel_start = start.copy()
             rel_start[0] = 0.0
-            real = b < INFINITY / 2
-            rel_b = np.where(real, b - np.einsum("mrd,d->mr", A, origin), b)
+            rel_b = np.where(cells.real, cells.b - cells.A @ origin, cells.b)
             problem = (
-                durations, rel_start, legs[-1] - origin, A, rel_b, alpha, beta, limits,
+                durations, rel_start, legs[-1] - origin, cells.A, rel_b, alpha + pc.margin_m, beta,
+                limits,
                 (f.d_min_m, d_top), f.d_nom_m, pc.jerk_weight, pc.size_weight,
                 pc.jerk_cost == "exact",
             )  # fmt: skip
-            x0 = self._warm_start(qp, legs, ends, origin, alpha, beta, d_top)
+            x0 = self._warm_start(qp, legs, ends, origin, cells, d_top)
             try:
                 # First without the rows of the limits that are rarely reached (SCREENED); if the
                 # answer breaks one, again with every row, from where the first solve ended.
                 for full in (False, True):
                     qp, solver = self._solver(qp.R, full)
                     x0, P, d_k, excursion, ms, its = self._solve(
-                        qp, solver, qp.values(*problem), x0, origin, A, b,
-                        alpha - pc.margin_m, beta, d_top,
-                    )  # fmt: skip
+                        qp, solver, qp.values(*problem), x0, origin, cells, d_top
+                    )
                     qp_ms += ms
                     iterations += its
                     if full or qp.hodograph_excess(P, durations, limits, SCREENED) <= LIMIT_TOL:
@@ -723,8 +776,7 @@ class Planner:
         legs: NDArray[np.float64],
         ends: NDArray[np.float64],
         origin: NDArray[np.float64],
-        alpha: NDArray[np.float64],
-        beta: NDArray[np.float64],
+        cells: TightenedCells,
         d_top: float,
     ) -> NDArray[np.float64]:
         """Where ADMM starts: the last certified plan resampled onto this replan's segment times
@@ -750,7 +802,7 @@ class Planner:
         x[: qp.n_p] = (P - origin).ravel()
         d = min(d, d_top)
         x[qp.d_index] = d
-        x[qp.delta_index] = (alpha + beta * d).max(axis=1) / qp.delta_scale
+        x[qp.delta_index] = (cells.shrink(d) + self.cfg.planner.margin_m) / qp.delta_scale
         return x
 
     def _solve(
@@ -760,10 +812,7 @@ class Planner:
         values: tuple[NDArray[np.float64], ...],
         x0: NDArray[np.float64],
         origin: NDArray[np.float64],
-        A: NDArray[np.float64],
-        b: NDArray[np.float64],
-        alpha: NDArray[np.float64],
-        beta: NDArray[np.float64],
+        cells: TightenedCells,
         d_top: float,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float, float, int]:
         """One QP solve with the equalities made exact and the result measured (`_read`); when
@@ -773,13 +822,13 @@ class Planner:
         res = solver.solve(*values, x0=x0)
         ms, its = res.solve_ms, res.iterations
         P, d_k, excursion = self._read(
-            qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, A, b, alpha, beta, d_top
+            qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, cells, d_top
         )
         if excursion > MAX_EXCURSION_M:
             res = solver.refine()
             ms, its = ms + res.solve_ms, its + res.iterations
             P, d_k, excursion = self._read(
-                qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, A, b, alpha, beta, d_top
+                qp.exact_equalities(res.x, a_vals, eq_target), qp, origin, cells, d_top
             )
         return res.x, P, d_k, excursion, ms, its
 
@@ -788,10 +837,7 @@ class Planner:
         x: NDArray[np.float64],
         qp: TrajectoryQp,
         origin: NDArray[np.float64],
-        A: NDArray[np.float64],
-        b: NDArray[np.float64],
-        alpha: NDArray[np.float64],
-        beta: NDArray[np.float64],
+        cells: TightenedCells,
         d_top: float,
     ) -> tuple[NDArray[np.float64], float, float]:
         """Control points (absolute), d_k and the worst excursion of a QP solution.
@@ -800,7 +846,7 @@ class Planner:
         solver meets only to its tolerance; a smaller d_k only widens the tightened cells."""
         P = x[: qp.n_p].reshape(self.layout.control_points_shape) + origin
         d_k = min(max(float(x[qp.d_index]), self.cfg.formation.d_min_m), d_top)
-        return P, d_k, self._excursion(P, A, b, alpha, beta, d_k)
+        return P, d_k, cells.excursion(P, d_k)
 
     def _pinned_size_limit(
         self,
@@ -808,56 +854,19 @@ class Planner:
         start: NDArray[np.float64],
         goal: NDArray[np.float64],
         durations: NDArray[np.float64],
-        A: NDArray[np.float64],
-        b: NDArray[np.float64],
-        alpha: NDArray[np.float64],
-        beta: NDArray[np.float64],
+        cells: TightenedCells,
     ) -> float:
         """The largest d_k at which the control points the equalities pin (P_0..P_2 of the first
-        segment by the start state, the last three at the local goal) lie in their cells
-        tightened by every size sample, alpha + beta d_k; -inf if no size fits them.
+        segment by the start state, the last three at the local goal) lie in their tightened
+        cells; -inf if no size fits them.
 
-        These points are exact, not a solver's answer, so no margin applies (`alpha` excludes it).
-        The QP has no corridor rows for them: d_k <= this limit replaces those rows exactly,
-        since a smaller d_k only widens every tightened cell (beta >= 0). A limit below d_min also
-        tells an attempt that no QP can solve, before any solve (OSQP needed 1,000-4,000
-        iterations to give up on such problems).
+        These points are exact, not a solver's answer, so no margin applies. The QP has no
+        corridor rows for them: d_k <= this limit replaces those rows exactly, since a smaller
+        d_k only widens every tightened cell. A limit below d_min also tells an attempt that no
+        QP can solve, before any solve (OSQP needed 1,000-4,000 iterations to give up on such
+        problems).
         """
-        limit = np.inf
-        real = b < INFINITY / 2
-        for m, points in ((0, qp.start_points(start, float(durations[0]))), (-1, goal[None])):
-            slack = b[m][:, None] - A[m] @ points.T  # (faces, points)
-            room = float(slack[real[m]].min())
-            for a_s, b_s in zip(alpha[m], beta[m], strict=True):
-                if b_s > 1e-12:
-                    limit = min(limit, (room - a_s) / b_s)
-                elif a_s > room + 1e-12:
-                    return -np.inf
-        return limit
-
-    @staticmethod
-    def _padded(corridor: Corridor, faces: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        M = len(corridor.polytopes)
-        dim = corridor.polytopes[0].dim
-        A = np.zeros((M, faces, dim))
-        b = np.full((M, faces), INFINITY)
-        for m, cell in enumerate(corridor.polytopes):
-            k = cell.A.shape[0]
-            A[m, :k], b[m, :k] = cell.A, cell.b
-        return A, b
-
-    @staticmethod
-    def _excursion(
-        P: NDArray[np.float64],
-        A: NDArray[np.float64],
-        b: NDArray[np.float64],
-        alpha: NDArray[np.float64],
-        beta: NDArray[np.float64],
-        d_k: float,
-    ) -> float:
-        """Worst amount by which a control point leaves its cell tightened by every size sample."""
-        lhs = np.einsum("mrd,mjd->mrj", A, P)  # (M, R, n+1)
-        shrink = (alpha + beta * d_k).max(axis=1)  # (M,)
-        real = b < INFINITY / 2
-        over = lhs - (b - shrink[:, None])[:, :, None]
-        return float(np.max(np.where(real[:, :, None], over, -np.inf)))
+        return min(
+            cells.size_limit(0, qp.start_points(start, float(durations[0]))),
+            cells.size_limit(-1, goal[None]),
+        )

@@ -8,7 +8,7 @@ import pytest
 from companion.bezier import BezierSegment
 from companion.config import ScenarioConfig, parse, to_table
 from companion.errors import PlanningError
-from companion.planner import MAX_EXCURSION_M, SCREENED, Planner, TrajectoryQp
+from companion.planner import MAX_EXCURSION_M, SCREENED, Planner, TightenedCells, TrajectoryQp
 from tests.plan_checks import check_plan, fly
 
 
@@ -122,7 +122,8 @@ def test_pinned_size_limit_is_where_the_pinned_points_touch_their_cells(paper_pl
     start = np.array([[0.1, -0.2], [0.3, 0.2], [0.1, 0.0]])
     goal, durations = np.array([0.2, 0.1]), np.array([1.0, 1.2, 0.9])
     alpha, beta = rng.uniform(0, 0.1, (3, 3)), rng.uniform(0.2, 1.1, (3, 3))
-    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, A, b, alpha, beta)
+    cells = TightenedCells(A, b, alpha, beta)
+    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, cells)
 
     def worst(d: float) -> float:
         shrink = (alpha + beta * d).max(axis=1)
@@ -133,7 +134,7 @@ def test_pinned_size_limit_is_where_the_pinned_points_touch_their_cells(paper_pl
     assert worst(limit) == pytest.approx(0.0, abs=1e-9)
     assert worst(limit + 1e-6) > 0.0
     b[0, 0] = A[0, 0] @ start[0] + alpha[0].max() - 1e-3  # no size fits: beyond even d = 0
-    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, A, b, alpha, beta)
+    limit = paper_planner._pinned_size_limit(qp, start, goal, durations, cells)
     assert limit < 0.0
 
 
@@ -154,3 +155,20 @@ def test_limits_left_out_of_the_first_solve_still_hold(paper_config, monkeypatch
     plans, refused = fly(planner, 6, paper_config.swarm.start)
     assert any(full) and not all(full)
     assert len(plans) >= 4
+
+
+def test_tightened_cells_excursion_matches_the_polytopes(paper_config) -> None:
+    """The padded cells' excursion equals the worst excursion of each control point from its
+    polytope shrunk by max_s alpha + beta d (padding rows never count)."""
+    planner = Planner(paper_config)
+    plan = planner.plan(0.0, np.zeros((3, 2)), None, 0)
+    rng = np.random.default_rng(5)
+    alpha, beta = rng.uniform(0, 0.1, (3, 3)), rng.uniform(0, 1.1, (3, 3))
+    cells = TightenedCells.of(plan.corridor, plan.corridor.max_faces + 2, alpha, beta)
+    P = plan.params.control_points + rng.normal(scale=0.3, size=plan.params.control_points.shape)
+    d = 0.7
+    direct = max(
+        float(cell.shrunk(cells.shrink(d)[m]).excursion(P[m]).max())
+        for m, cell in enumerate(plan.corridor.polytopes)
+    )
+    assert cells.excursion(P, d) == pytest.approx(direct, abs=1e-12)
