@@ -54,10 +54,16 @@ def bernstein(n: int, tau: ArrayLike) -> NDArray[np.float64]:
     tau = np.asarray(tau, dtype=np.float64)
     if tau.ndim != 1:
         raise ValueError(f"tau must have shape (K,), got {tau.shape}")
-    j = np.arange(n + 1)
-    binom = np.array([comb(n, int(k)) for k in j], dtype=np.float64)
+    j, binom = _binomials(n)
     # 0**0 = 1 in numpy, so the end points tau = 0 and tau = 1 come out exact.
     return binom * tau[:, None] ** j * (1.0 - tau[:, None]) ** (n - j)
+
+
+@lru_cache(maxsize=64)
+def _binomials(n: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """j = 0..n and C(n, j), for `bernstein` (a hot path: the planner's warm start)."""
+    j = np.arange(n + 1)
+    return j, np.array([comb(n, int(k)) for k in j], dtype=np.float64)
 
 
 @lru_cache(maxsize=64)

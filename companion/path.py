@@ -357,8 +357,9 @@ def cut_horizon(
         pts = pts[: segments + 1]
         final = False
     pts = list(pts)
+    lengths = [float(x) for x in np.linalg.norm(np.diff(np.asarray(pts), axis=0), axis=1)]
     while len(pts) - 1 < segments:
-        lengths = [np.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
-        i = int(np.argmax(lengths))
+        i = lengths.index(max(lengths))  # the first longest, as argmax
         pts.insert(i + 1, 0.5 * (pts[i] + pts[i + 1]))
+        lengths[i : i + 1] = [0.5 * lengths[i]] * 2
     return np.asarray(pts), final

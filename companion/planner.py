@@ -213,6 +213,7 @@ class TrajectoryQp:
         free[-1, n - 2 :] = False
         self.free_points = free
         self._corr_mask = np.broadcast_to(free[:, None, :], (M, R, n + 1))
+        self._corr_cell = np.nonzero(self._corr_mask)[:2]  # (m, r) of every corridor row
         rows: list[NDArray[np.int64]] = []
         cols: list[NDArray[np.int64]] = []
         row = 0
@@ -308,7 +309,14 @@ class TrajectoryQp:
         a_rows, a_cols = self.pattern.a_rows, self.pattern.a_cols
         entries0 = np.flatnonzero((a_rows < self.n_eq) & (a_rows % D == 0))
         assert np.all(a_cols[entries0] % D == 0), "equality row groups are not axis-major"
-        self._eq_axis0 = (np.arange(0, self.n_eq, D), entries0, a_cols[entries0] // D)
+        rows0 = np.arange(0, self.n_eq, D)
+        # where each entry goes in the (rows per axis, points) matrix, and every axis's targets
+        self._eq_axis0 = (
+            rows0,
+            entries0,
+            (np.searchsorted(rows0, a_rows[entries0]), a_cols[entries0] // D),
+            rows0[:, None] + np.arange(D)[None, :],  # axis k's rows follow axis 0's
+        )
         # Value templates of the equality rows, in row order, with the power of the duration
         # each entry is divided by (derivative order r: 1 / T^r).
         unit = self._unit_d
@@ -334,11 +342,11 @@ class TrajectoryQp:
         Every equality row constrains one axis, with the same coefficients on every axis, so
         the projection is one small system (rows per axis) solved for all axes at once.
         """
-        D, rows0, entries0, points0 = self.dim, *self._eq_axis0
+        D, rows0, entries0, at, axis_rows = self.dim, *self._eq_axis0
         E = np.zeros((len(rows0), self.n_p // D))
-        E[np.searchsorted(rows0, self.pattern.a_rows[entries0]), points0] = a_values[entries0]
+        E[at] = a_values[entries0]
         P = x[: self.n_p].reshape(-1, D)  # (points, axes)
-        T = target[rows0[:, None] + np.arange(D)[None, :]]  # axis k's rows follow axis 0's
+        T = target[axis_rows]
         fix = E.T @ np.linalg.solve(E @ E.T, E @ P - T)
         out = x.copy()
         out[: self.n_p] = (P - fix).ravel()
@@ -392,7 +400,7 @@ class TrajectoryQp:
         A (M, R, dim) and b (M, R) are the padded cells (zero rows with b = +inf are padding);
         the tightening of sample s on segment m is size_alpha[m, s] + size_beta[m, s] d_k.
         """
-        M, n, D, R, S = self.M, self.n, self.dim, self.R, self.SIZE_SAMPLES
+        M, n, D, S = self.M, self.n, self.dim, self.SIZE_SAMPLES
         T = durations
         parts: list[NDArray[np.float64]] = [
             self._start_vals / T[0] ** self._start_pow,
@@ -403,14 +411,11 @@ class TrajectoryQp:
             parts.append((self._joint_vals / Tj**self._joint_pow).ravel())
         eq = np.concatenate([start[:3].ravel(), goal, np.zeros(2 * D), np.zeros(self.n_joint)])
         lo, hi = eq, eq
-        mask = self._corr_mask
-        corr = np.empty((int(mask.sum()), D + 1))
-        corr[:, :D] = np.broadcast_to(A[:, :, None, :], (M, R, n + 1, D))[mask]
-        # padding rows: 0 <= inf
-        real = np.where(b < INFINITY / 2, self.delta_scale, 0.0)
-        corr[:, D] = np.broadcast_to(real[:, :, None], (M, R, n + 1))[mask]
+        corr_u = b[self._corr_cell]
+        corr = np.empty((len(corr_u), D + 1))
+        corr[:, :D] = A[self._corr_cell]
+        corr[:, D] = np.where(corr_u < INFINITY / 2, self.delta_scale, 0.0)  # padding: 0 <= inf
         parts.append(corr.ravel())
-        corr_u = np.broadcast_to(b[:, :, None], (M, R, n + 1))[mask]
         shrink = np.stack([size_beta, np.full((M, S), -self.delta_scale)], axis=-1)
         parts.append(shrink.ravel())
         lo_arr = [lo, np.full(corr_u.size + M * S, -INFINITY)]
@@ -787,7 +792,7 @@ class Planner:
         (median 200 -> 150) than starting from the solver's last solution, which lies at other
         times and relative to another origin."""
         n = qp.n
-        tau = np.linspace(0.0, 1.0, n + 1)
+        tau = np.arange(n + 1) / n
         if self._last_plan is None:
             d = self.cfg.formation.d_nom_m
             P = legs[:-1, None, :] + tau[None, :, None] * np.diff(legs, axis=0)[:, None, :]
