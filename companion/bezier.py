@@ -169,10 +169,18 @@ def piecewise_positions(
     P = np.asarray(control_points, dtype=np.float64)
     T = np.asarray(durations, dtype=np.float64)
     starts = t0 + np.concatenate([[0.0], np.cumsum(T)[:-1]])
-    tc = clamp(np.asarray(t, dtype=np.float64), t0, starts[-1] + T[-1])
-    idx = np.searchsorted(starts[1:], tc, side="right")
-    tau = clamp((tc - starts[idx]) / T[idx], 0.0, 1.0)
+    idx, tau = _locate(starts, T, np.asarray(t, dtype=np.float64))
     return np.einsum("kj,kjd->kd", bernstein(P.shape[1] - 1, tau), P[idx])
+
+
+def _locate(
+    starts: NDArray[np.float64], durations: NDArray[np.float64], t: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Segment index and tau in [0, 1] for absolute times t, clamped to the span of segments
+    starting at `starts` (absolute) with `durations`; at a breakpoint, the later segment."""
+    tc = clamp(t, starts[0], starts[-1] + durations[-1])
+    idx = np.searchsorted(starts[1:], tc, side="right")
+    return idx, clamp((tc - starts[idx]) / durations[idx], 0.0, 1.0)
 
 
 @lru_cache(maxsize=64)
@@ -354,13 +362,6 @@ class BezierTrajectory:
         """(M, n + 1, dim) control points of all segments."""
         return np.stack([s.control_points for s in self.segments])
 
-    def _locate(self, t: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-        """Segment index and tau in [0, 1] for absolute times (clamped to the span)."""
-        tc = clamp(t, self.t0, self.t_end)
-        idx = np.searchsorted(self._starts[1:], tc, side="right")
-        tau = clamp((tc - self._starts[idx]) / self._durations[idx], 0.0, 1.0)
-        return idx, tau
-
     def eval(self, t: ArrayLike, order: int = 0) -> NDArray[np.float64]:
         """p^(order)(t) at absolute time(s): scalar -> (dim,), (K,) -> (K, dim)."""
         _check_order(order)
@@ -369,14 +370,14 @@ class BezierTrajectory:
             raise ValueError(f"t must be a scalar or have shape (K,), got {t_arr.shape}")
         if order > self.degree:
             return np.zeros((*t_arr.shape, self.dim))
-        idx, tau = self._locate(t_arr)
+        idx, tau = _locate(self._starts, self._durations, t_arr)
         # (..., n+1) powers against (..., n+1, dim) coefficients of the located segments.
         return np.einsum("...k,...kd->...d", _powers(tau, self.degree), self._coeffs[idx, order])
 
     def derivatives(self, t: float, max_order: int = 4) -> NDArray[np.float64]:
         """(max_order + 1, dim): p, p', ..., p^(max_order) at absolute time t (scalar)."""
         _check_order(max_order)
-        idx, tau = self._locate(np.asarray(float(t)))
+        idx, tau = _locate(self._starts, self._durations, np.asarray(float(t)))
         n = self.degree
         out = np.zeros((max_order + 1, self.dim))
         top = min(max_order, n)

@@ -73,14 +73,14 @@ PROFILE_ACCEL = 0.25  # and speeds up / slows down at this fraction of the accel
 # pushes far along the current velocity — across a narrow cell when the route turns; a short
 # first segment fixes that. Longer durations lower speeds, accelerations and jerks.
 RETRIES = ((None, 1.0), (0.3, 1.0), (0.3, 1.4), (0.12, 1.0), (None, 1.4), (0.3, 2.0))
-FRESH_ROUTE_EVERY = 5
+FRESH_ROUTE_EVERY = 5  # replans between full roadmap searches
 # Hodograph orders (2: acceleration, 3: jerk) whose limits the first solve of a replan leaves out:
 # minimising jerk keeps them far from their limits (on the benchmark's replans no acceleration
 # point came within 5 % of its limit, jerk points in 9 % of the paper replans and none in 3-D),
 # and their rows were a fifth of the QP's. The answer is checked against them (LIMIT_TOL,
 # relative) and solved again with every row if it breaks one.
 SCREENED = (2, 3)
-LIMIT_TOL = 1e-3  # replans between full roadmap searches
+LIMIT_TOL = 1e-3
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,9 +211,8 @@ class TrajectoryQp:
         free = np.ones((M, n + 1), dtype=bool)  # control points not pinned by the equalities
         free[0, :3] = False
         free[-1, n - 2 :] = False
-        self.free_points = free
-        self._corr_mask = np.broadcast_to(free[:, None, :], (M, R, n + 1))
-        self._corr_cell = np.nonzero(self._corr_mask)[:2]  # (m, r) of every corridor row
+        mask = np.broadcast_to(free[:, None, :], (M, R, n + 1))  # (m, r, j) with a corridor row
+        self._corr_cell = np.nonzero(mask)[:2]  # (m, r) of every corridor row
         rows: list[NDArray[np.int64]] = []
         cols: list[NDArray[np.int64]] = []
         row = 0
@@ -244,7 +243,6 @@ class TrajectoryQp:
         self.n_joint = row - self.joint_start
         self.n_eq = row  # boundary and joint rows come first: the equality constraints
         # corridor rows (m, r, j) of the free points: dim entries of P[m, j] then delta_m
-        mask = self._corr_mask
         n_corr = int(mask.sum())
         p_cols = np.broadcast_to(pid[:, None, :, :], (M, R, n + 1, D))[mask]
         s_cols = np.broadcast_to(self.delta_index[:, None, None], (M, R, n + 1))[mask]
@@ -722,9 +720,8 @@ class Planner:
             rel_start[0] = 0.0
             rel_b = np.where(cells.real, cells.b - cells.A @ origin, cells.b)
             problem = (
-                durations, rel_start, legs[-1] - origin, cells.A, rel_b, alpha + pc.margin_m, beta,
-                limits,
-                (f.d_min_m, d_top), f.d_nom_m, pc.jerk_weight, pc.size_weight,
+                durations, rel_start, legs[-1] - origin, cells.A, rel_b, alpha + pc.margin_m,
+                beta, limits, (f.d_min_m, d_top), f.d_nom_m, pc.jerk_weight, pc.size_weight,
                 pc.jerk_cost == "exact",
             )  # fmt: skip
             x0 = self._warm_start(qp, legs, ends, origin, cells, d_top)
