@@ -192,9 +192,9 @@ class TransportNet:
         return self._net_stats() if self._net_stats is not None else None
 
     def close(self) -> None:
-        self.transport.close()
-        for close in self._closers:
+        for close in self._closers:  # first: they may borrow the transport's session
             close()
+        self.transport.close()
 
 
 # --- logs ----------------------------------------------------------------------------------------
@@ -1045,7 +1045,9 @@ _PHASE_NAMES = {p.code: p.value for p in Phase}
 def open_swarm_net(
     cfg: ScenarioConfig, vehicle_id: int, endpoint: str | None, clock: Clock
 ) -> TransportNet:
-    """The Zenoh swarm network of one companion: its data channel and everyone's status."""
+    """The Zenoh swarm network of one companion on one session: its data channel, and the
+    statuses it reads (the leader everyone's and the router's statistics, a follower only the
+    leader's)."""
     from companion.transport import SwarmMonitor, ZenohTransport  # noqa: PLC0415 - loads zenoh
 
     layout = Layout(
@@ -1057,10 +1059,13 @@ def open_swarm_net(
         cfg, vehicle_id, size, endpoint=endpoint, clock=clock.now
     )
     try:
+        leader = vehicle_id == 0
         monitor = SwarmMonitor(
             cfg.swarm.name,
             cfg.n_followers + 1,
-            endpoint=endpoint,
+            session=transport.session,
+            vehicles=None if leader else (0,),
+            net_stats=leader,
             clock=clock.now,
             skew_tolerance_s=cfg.network.skew_tolerance_s,
         )

@@ -29,6 +29,7 @@ import heapq
 import itertools
 import json
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -87,6 +88,17 @@ INBOX_SIZE = 4096  # arrivals held between two ticks; beyond this the oldest are
 TX_QUEUE_BATCHES = 16  # Zenoh's transmit queue per link for data messages (default 2, max 16)
 RECONNECT_INIT_MS = 100  # a client retries its router this soon after losing it ...
 RECONNECT_MAX_MS = 1000  # ... backing off to at most this period
+# Zenoh's thread pools for this process (RON, read once, when the first session opens). Its
+# default is ten threads (two per pool), and a message hops between them: on a VM each hop to
+# a sleeping thread is a wake-up costing tens of microseconds of CPU. A companion moves ~100
+# small messages a second, the router ~3,000; one application thread (receiving, routing, our
+# callbacks) and one transmit thread carry that with a third fewer wake-ups (the swarm
+# benchmark measures it). A ZENOH_RUNTIME set by the user wins.
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME_DEFAULT = (
+    "(app: (worker_threads: 1), tx: (worker_threads: 1), "
+    "rx: (handover: app), acc: (handover: app), net: (handover: app))"
+)
 
 
 # --- key expressions --------------------------------------------------------------------------
@@ -142,6 +154,9 @@ def zenoh_config(
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # Our messages are a few hundred bytes over TCP: shared memory would only add its watchdog
+    # threads (20 wake-ups a second each, per process).
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     # Zenoh queues 2 batches per priority and drops after 1 ms when they are full; an express
     # message is a batch of its own, so a burst (the router fanning one message out to every
     # receiver) or a few ms without CPU would drop data. Room for 16 rides that out.
@@ -182,6 +197,7 @@ def open_session(
     """Open a Zenoh session, translating Zenoh's errors into `TransportError` (a malformed
     endpoint is a `ConfigError`: the user's value, not the network)."""
     check_endpoint(endpoint)
+    os.environ.setdefault(RUNTIME_ENV, RUNTIME_DEFAULT)  # before Zenoh starts its pools
     try:
         return zenoh.open(zenoh_config(mode, endpoint, connect_timeout_s=connect_timeout_s))
     except zenoh.ZError as exc:
@@ -464,6 +480,11 @@ class ZenohTransport:
                     log.debug("undeclare: %s", exc)
             self._session.close()
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The Zenoh session, for other subscriptions of this process (`SwarmMonitor`)."""
+        return self._session
+
     def __enter__(self) -> ZenohTransport:
         return self
 
@@ -480,18 +501,31 @@ class StatusSample:
 
 
 class SwarmMonitor:
-    """The launcher's view over Zenoh: every companion's status and the router's statistics."""
+    """A view over Zenoh of the companions' statuses and the router's statistics.
+
+    The launcher watches every vehicle on a session of its own (`endpoint`). A companion borrows
+    its transport's `session` and watches only what it reads: the leader every status and the
+    statistics, a follower only the leader's status. Every status otherwise reaches every
+    companion, N^2 deliveries a period, and the statistics (a JSON document of every edge, tens
+    of kilobytes with 24 followers) once a second."""
 
     def __init__(
         self,
         name: str,
         n_vehicles: int,
         *,
-        endpoint: str,
+        endpoint: str | None = None,
+        session: zenoh.Session | None = None,
+        vehicles: Sequence[int] | None = None,
+        net_stats: bool = True,
         clock: Clock = time.time,
         skew_tolerance_s: float = 0.05,
         connect_timeout_s: float = 5.0,
     ) -> None:
+        if (endpoint is None) == (session is None):
+            raise ValueError("SwarmMonitor: give either an endpoint or a session")
+        if vehicles is not None and not all(0 <= v < n_vehicles for v in vehicles):
+            raise ValueError(f"vehicles: expected ids in 0..{n_vehicles - 1}, got {vehicles!r}")
         self.name = name
         self._clock = clock
         self._inbox = _Inbox(-1, Rules.for_status(n_vehicles, skew_tolerance_s))
@@ -501,18 +535,30 @@ class SwarmMonitor:
         self._net_stats: dict[str, Any] | None = None
         self.bad_net_stats = 0
         self._closed = False
-        self._session = open_session("client", endpoint, connect_timeout_s=connect_timeout_s)
+        self._owns_session = session is None
+        if session is None:
+            assert endpoint is not None
+            session = open_session("client", endpoint, connect_timeout_s=connect_timeout_s)
+        self._session = session
+        keys = (
+            [status_subscription(name)]
+            if vehicles is None
+            else [status_key(name, v) for v in sorted(set(vehicles))]
+        )
+        self._subs: list[zenoh.Subscriber[None]] = []
         try:
-            self._subs = [
-                self._session.declare_subscriber(
-                    status_subscription(name), enqueue_callback(self._on_status)
-                ),
-                self._session.declare_subscriber(
-                    net_stats_key(name), enqueue_callback(self._on_stats)
-                ),
-            ]
+            for key in keys:
+                self._subs.append(
+                    session.declare_subscriber(key, enqueue_callback(self._on_status))
+                )
+            if net_stats:
+                self._subs.append(
+                    session.declare_subscriber(
+                        net_stats_key(name), enqueue_callback(self._on_stats)
+                    )
+                )
         except zenoh.ZError as exc:
-            self._session.close()
+            self._release()
             raise TransportError(f"zenoh: cannot subscribe to the swarm status ({exc})") from exc
 
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -560,15 +606,20 @@ class SwarmMonitor:
             return self._inbox.validator.counts()
 
     def close(self) -> None:
+        """Undeclare the subscriptions, and close the session if it is the monitor's own."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            for sub in self._subs:
-                try:
-                    sub.undeclare()
-                except zenoh.ZError as exc:
-                    log.debug("undeclare: %s", exc)
+            self._release()
+
+    def _release(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
+        if self._owns_session:
             self._session.close()
 
 

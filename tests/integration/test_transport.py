@@ -326,6 +326,38 @@ def test_status_and_net_stats_reach_the_monitor(zrouter: str, injector: zenoh.Se
 
 
 @pytest.mark.integration
+def test_a_monitor_on_a_borrowed_session_sees_only_what_it_watches(
+    zrouter: str, injector: zenoh.Session
+) -> None:
+    """A follower's view: the leader's status only, no statistics, on its transport's session
+    (which closing the monitor leaves open)."""
+    vs = transports(zrouter, "emulated", range(0, 3))
+    monitor = SwarmMonitor("t", N + 1, session=vs[1].session, vehicles=(0,), net_stats=False)
+    try:
+        time.sleep(0.3)
+        for v in vs:
+            v.publish_status(StatusReport(phase=v.vehicle_id + 1), time.time())
+        injector.put(net_stats_key("t"), json.dumps({"epoch": 1.0}))
+        board = wait_for(monitor.statuses)
+        time.sleep(0.3)  # the others' statuses, had they been watched, would be in by now
+        assert set(monitor.statuses()) == {0} and board[0].report.phase == 1
+        assert monitor.net_stats() is None
+        monitor.close()
+        vs[1].publish_status(StatusReport(phase=7), time.time())  # the session still works
+    finally:
+        monitor.close()
+        close_all(vs)
+
+
+@pytest.mark.integration
+def test_a_monitor_needs_exactly_one_of_endpoint_and_session(zrouter: str) -> None:
+    with pytest.raises(ValueError, match="either an endpoint or a session"):
+        SwarmMonitor("t", N + 1)
+    with pytest.raises(ValueError, match="vehicles"):
+        SwarmMonitor("t", N + 1, endpoint=zrouter, vehicles=(N + 1,))
+
+
+@pytest.mark.integration
 def test_bounded_inbox_counts_what_it_drops(zrouter: str, injector: zenoh.Session) -> None:
     f1 = ZenohTransport("t", 1, RULES, endpoint=zrouter, inbox_size=8)
     try:
