@@ -1199,6 +1199,10 @@ class Fleet:
         self._est_p = np.zeros((n, 3))
         self._est_v = np.zeros((n, 3))
         self._est_q = np.array(state.quaternion)
+        # Geodetic views for telemetry: home is fixed; the estimate's, computed for the whole
+        # fleet when first asked after an estimator update (streams ask ~50 times per update).
+        self._home_lla = ned_to_geodetic(self.origins * np.array([1.0, 1.0, 0.0]), self.home)
+        self._est_lla: NDArray[np.float64] | None = None
         # Controller memory.
         self._vel_int = np.zeros((n, 3))
         self._rate_int = np.zeros((n, 3))
@@ -1428,6 +1432,7 @@ class Fleet:
             self._est_p += s.noise_position_m * self.rng.standard_normal((self.n, 3))
         if s.noise_velocity_mps > 0:
             self._est_v += s.noise_velocity_mps * self.rng.standard_normal((self.n, 3))
+        self._est_lla = None
 
     def _position_tick(self) -> None:
         dt_pos = self.pos_every * self.dt
@@ -1611,9 +1616,9 @@ class Fleet:
         roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
         pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
         yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        origin = self.origins[i]
-        lla = ned_to_geodetic(origin + p, self.home)
-        home = ned_to_geodetic(origin * np.array([1.0, 1.0, 0.0]), self.home)
+        if self._est_lla is None:
+            self._est_lla = ned_to_geodetic(self.origins + self._est_p, self.home)
+        lla, home = self._est_lla[i], self._home_lla[i]
         rates = self._x[W_ROWS, i]
         if c.crashed:
             status = 6  # MAV_STATE_EMERGENCY

@@ -607,3 +607,25 @@ def test_fleet_from_config_uses_spawn_origins() -> None:
     tm = f.telemetry(2)
     assert tm.mode is FlightMode.AUTO_LOITER and not tm.armed
     assert tm.landed_state is LandedState.ON_GROUND
+
+
+def test_telemetry_geodetic_follows_the_estimate_of_each_vehicle() -> None:
+    """GLOBAL_POSITION_INT and HOME_POSITION come from the fleet's geodetic views, computed once
+    per estimator update: they must still be each vehicle's own, and move with its estimate."""
+    from companion.frames import ned_to_geodetic
+
+    f = make_fleet(3, position_valid_after_s=0.0)
+    f.run_for(0.2)
+    for i in range(3):
+        tm = f.telemetry(i)
+        lla = ned_to_geodetic(f.origins[i] + np.array(tm.position), f.home)
+        np.testing.assert_allclose((tm.lat_deg, tm.lon_deg, tm.alt_amsl_m), lla, rtol=0, atol=1e-9)
+        home = ned_to_geodetic(f.origins[i] * np.array([1.0, 1.0, 0.0]), f.home)
+        np.testing.assert_allclose((tm.home_lat_deg, tm.home_lon_deg, tm.home_alt_m), home)
+    before = f.telemetry(1)
+    f._x[0, 1] += 10.0  # noqa: SLF001 - move vehicle 1 north by 10 m
+    f.run_for(0.05)  # past the next estimator update
+    after = f.telemetry(1)
+    assert after.position[0] == pytest.approx(before.position[0] + 10.0, abs=0.1)
+    lla = ned_to_geodetic(f.origins[1] + np.array(after.position), f.home)
+    np.testing.assert_allclose((after.lat_deg, after.lon_deg), lla[:2], rtol=0, atol=1e-9)
