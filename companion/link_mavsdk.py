@@ -46,6 +46,7 @@ from companion.mavlink_url import MavlinkUrl, parse_mavlink_url
 from companion.vehicle_link import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     Autopilot,
+    HeartbeatAttempts,
     LandedState,
     StatusText,
     SystemStatus,
@@ -406,10 +407,7 @@ class MavsdkLink:
     # --- lifecycle ----------------------------------------------------------------------------
 
     async def connect(self, timeout_s: float = 10.0, retries: int = 3) -> None:
-        if not timeout_s > 0 or retries < 0:
-            raise ValueError(
-                f"connect: expected timeout_s > 0 and retries >= 0, got {timeout_s}, {retries}"
-            )
+        tries = HeartbeatAttempts(self.url, self._want_sysid, timeout_s, retries, log)
         _route_mavsdk_log()
         self._loop = asyncio.get_running_loop()
         if self._mavsdk is None:
@@ -420,34 +418,17 @@ class MavsdkLink:
                 await self._mavsdk.add_any_connection(self._url.mavsdk())
             except MavsdkConnectionError as exc:
                 raise LinkError(f"cannot open {self.url} with MAVSDK: {exc}") from exc
-        attempts = retries + 1
         system: AsyncSystem | None = None
-        for attempt in range(1, attempts + 1):
+        for attempt in tries:
             deadline = self._loop.time() + timeout_s
             while system is None and (left := deadline - self._loop.time()) > 0:
-                log.info(
-                    "waiting for a heartbeat on %s: %.0f s left (attempt %d/%d)",
-                    self.url,
-                    math.ceil(left),
-                    attempt,
-                    attempts,
-                )
+                tries.waiting(left, attempt)
                 system = await self._find_system(min(left, 1.0))
             if system is not None:
                 break
-            log.warning(
-                "no heartbeat on %s within %g s (attempt %d/%d)",
-                self.url,
-                timeout_s,
-                attempt,
-                attempts,
-            )
+            tries.missed(attempt)
         if system is None:
-            who = f"system {self._want_sysid}" if self._want_sysid is not None else "a vehicle"
-            raise LinkError(
-                f"no heartbeat from {who} on {self.url} "
-                f"after {attempts} attempt(s) of {timeout_s:g} s"
-            )
+            raise tries.failed()
         self._system = system
         self._sysid = await system.get_system_id()
         autopilot = await system.autopilot_type()

@@ -50,6 +50,7 @@ from companion.vehicle_link import (  # noqa: E402
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
     MAV_MODE_FLAG_SAFETY_ARMED,
     Autopilot,
+    HeartbeatAttempts,
     LandedState,
     MavResult,
     StatusText,
@@ -564,20 +565,16 @@ class PymavlinkLink:
 
     async def connect(self, timeout_s: float = 10.0, retries: int = 3) -> None:
         """Wait for the vehicle's HEARTBEAT, then request telemetry; LinkError naming the URL."""
-        if not timeout_s > 0 or retries < 0:
-            raise ValueError(
-                f"connect: expected timeout_s > 0 and retries >= 0, got {timeout_s}, {retries}"
-            )
-        attempts = retries + 1
+        tries = HeartbeatAttempts(self.url, self._want_sysid, timeout_s, retries, log)
         loop = asyncio.get_running_loop()
-        for attempt in range(1, attempts + 1):
+        for attempt in tries:
             if self._conn is None:
                 try:
                     await loop.run_in_executor(None, self._open)  # tcp/serial opens block
                 except LinkError as exc:
-                    if self._url.kind != "tcpout" or attempt == attempts:
+                    if self._url.kind != "tcpout" or attempt == tries.attempts:
                         raise
-                    log.warning("%s; retrying (attempt %d/%d)", exc, attempt, attempts)
+                    log.warning("%s; retrying (attempt %d/%d)", exc, attempt, tries.attempts)
                     await asyncio.sleep(timeout_s)
                     continue
                 if self._tlog_path is not None and self._tlog is None:
@@ -587,40 +584,26 @@ class PymavlinkLink:
             deadline = loop.time() + timeout_s
             self._begin_wait()
             try:
-                await self._await_heartbeat(deadline, attempt, attempts)
+                await self._await_heartbeat(deadline, attempt, tries)
             finally:
                 self._end_wait()
             if self._t_heartbeat > -math.inf:
                 break
-            log.warning(
-                "no heartbeat on %s within %g s (attempt %d/%d)",
-                self.url,
-                timeout_s,
-                attempt,
-                attempts,
-            )
+            tries.missed(attempt)
         else:
-            who = f"system {self._want_sysid}" if self._want_sysid is not None else "a vehicle"
-            raise LinkError(
-                f"no heartbeat from {who} on {self.url} "
-                f"after {attempts} attempt(s) of {timeout_s:g} s"
-            )
+            raise tries.failed()
         self._connected_log()
         await self._request_streams()
 
-    async def _await_heartbeat(self, deadline: float, attempt: int, attempts: int) -> None:
+    async def _await_heartbeat(
+        self, deadline: float, attempt: int, tries: HeartbeatAttempts
+    ) -> None:
         loop = asyncio.get_running_loop()
         while self._t_heartbeat == -math.inf:
             left = deadline - loop.time()
             if left <= 0:
                 return
-            log.info(
-                "waiting for a heartbeat on %s: %.0f s left (attempt %d/%d)",
-                self.url,
-                math.ceil(left),
-                attempt,
-                attempts,
-            )
+            tries.waiting(left, attempt)
             self._send_heartbeat()  # udpout/tcp peers only learn about us from our traffic
             self._changed.clear()
             with contextlib.suppress(TimeoutError):

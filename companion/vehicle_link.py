@@ -25,7 +25,7 @@ import contextlib
 import enum
 import logging
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -51,6 +51,7 @@ __all__ = [
     "SystemStatus",
     "VehicleLink",
     "VehicleTelemetry",
+    "HeartbeatAttempts",
     "ardupilot_mode_number",
     "flight_mode_name",
     "is_vehicle_heartbeat",
@@ -478,6 +479,63 @@ async def wait_until(
         changed.clear()
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(changed.wait(), min(deadline - now, 0.5))
+
+
+class HeartbeatAttempts:
+    """The attempts of a `connect`: validated arguments, the same progress lines (on the
+    backend's `logger`) and the same final error for every backend (each waits for the
+    heartbeat its own way).
+
+        tries = HeartbeatAttempts(url, want_sysid, timeout_s, retries, log)
+        for attempt in tries:       # 1 .. retries + 1
+            ...; tries.waiting(seconds_left, attempt); ...
+            tries.missed(attempt)   # this attempt ran out
+        raise tries.failed()
+    """
+
+    def __init__(
+        self,
+        url: str,
+        want_sysid: int | None,
+        timeout_s: float,
+        retries: int,
+        logger: logging.Logger = log,
+    ) -> None:
+        if not timeout_s > 0 or retries < 0:
+            raise ValueError(
+                f"connect: expected timeout_s > 0 and retries >= 0, got {timeout_s}, {retries}"
+            )
+        self.url, self.want_sysid, self.timeout_s = url, want_sysid, timeout_s
+        self.attempts = retries + 1
+        self._log = logger
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(1, self.attempts + 1))
+
+    def waiting(self, left_s: float, attempt: int) -> None:
+        self._log.info(
+            "waiting for a heartbeat on %s: %.0f s left (attempt %d/%d)",
+            self.url,
+            math.ceil(left_s),
+            attempt,
+            self.attempts,
+        )
+
+    def missed(self, attempt: int) -> None:
+        self._log.warning(
+            "no heartbeat on %s within %g s (attempt %d/%d)",
+            self.url,
+            self.timeout_s,
+            attempt,
+            self.attempts,
+        )
+
+    def failed(self) -> LinkError:
+        who = f"system {self.want_sysid}" if self.want_sysid is not None else "a vehicle"
+        return LinkError(
+            f"no heartbeat from {who} on {self.url} "
+            f"after {self.attempts} attempt(s) of {self.timeout_s:g} s"
+        )
 
 
 # --- the interface --------------------------------------------------------------------------

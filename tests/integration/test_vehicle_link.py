@@ -32,7 +32,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
 from companion import config, frames  # noqa: E402
 from companion.errors import LinkError  # noqa: E402
 from companion.link_pymavlink import PymavlinkLink  # noqa: E402
-from companion.vehicle_link import Autopilot, LandedState, SystemStatus, open_link  # noqa: E402
+from companion.vehicle_link import (  # noqa: E402
+    Autopilot,
+    HeartbeatAttempts,
+    LandedState,
+    SystemStatus,
+    open_link,
+)
 from sitl.ports import free_udp_port
 
 pytestmark = pytest.mark.integration
@@ -651,6 +657,20 @@ def test_no_heartbeat_is_a_link_error_naming_the_url(caplog: pytest.LogCaptureFi
     assert 1.1 <= elapsed < 3.0
     countdown = [r.getMessage() for r in caplog.records if "s left" in r.getMessage()]
     assert countdown and url in countdown[0] and "attempt 1/2" in countdown[0]
+
+
+@pytest.mark.parametrize(("timeout_s", "retries"), [(0.0, 1), (-1.0, 1), (math.nan, 1), (1.0, -1)])
+def test_connect_refuses_a_bad_timeout_or_retry_count(timeout_s: float, retries: int) -> None:
+    with pytest.raises(ValueError, match="timeout_s > 0 and retries >= 0"):
+        HeartbeatAttempts("udpin://127.0.0.1:1", None, timeout_s, retries)
+
+
+def test_heartbeat_attempts_count_from_one_and_name_the_system() -> None:
+    tries = HeartbeatAttempts("udpin://127.0.0.1:1", 7, 2.5, 2)
+    assert list(tries) == [1, 2, 3]
+    assert str(tries.failed()) == (
+        "no heartbeat from system 7 on udpin://127.0.0.1:1 after 3 attempt(s) of 2.5 s"
+    )
 
 
 def test_other_systems_on_the_link_are_ignored() -> None:
