@@ -1,7 +1,7 @@
 """Benchmark: the largest swarm `sitl up` flies in real time on this machine.
 
-For N = 4, 8, 12, 16, 20, 24 followers (stopping after the first N that is not real time, unless
-``--all``) it runs
+For N = 4, 8, 12, 16, 20, 24 followers (stopping after the first N that is not real time even
+without the stalls' ticks, see below, unless ``--all``) it runs
 `sitl up` — router, SITL fleet and N + 1 companion processes, all real — on a generated scenario:
 a straight 8 m flight, N followers evenly spaced on a ring (wide enough that they never touch),
 three topology modes of a chain 1 -> 2 -> ... -> N with the leader's access rotating over it
@@ -24,7 +24,11 @@ every interval over 3 ms in which it was kept off the CPU: a stall of the host (
 of the whole machine (this swarm's own load and anything else running), which delays every
 process at once. The tick lateness is reported as measured (the headline and the real-time
 criterion) and again without the ticks that overlapped such a stall
-(``*_without_stalls``, clearly a different figure: what the companions' own scheduling costs).
+(``*_without_stalls``, clearly a different figure: what the companions' own scheduling costs),
+and ``max_realtime_followers_without_stalls`` is the largest N that meets the criterion on those
+ticks (misses as measured). At large N the swarm's own load starves the probe too, so that figure
+flatters the swarm there; it tracks the code's cost from run to run, it does not replace the
+criterion.
 
 The last line of output is one JSON object with at least ``max_realtime_followers``,
 ``cpu_per_companion_pct``, ``s_latency_p50_ms`` and ``s_latency_p99_ms`` (those three at the
@@ -244,6 +248,14 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     result["realtime"] = bool(
         result["reached_goal"] and miss_ratio < MISS_RATIO_MAX and p99_late <= LATENESS_P99_MAX_MS
     )
+    # Not the criterion: the same test on the ticks that met no stall (the misses as measured).
+    quiet_p99 = result["tick_lateness_p99_ms_without_stalls"]
+    result["realtime_without_stalls"] = bool(
+        result["reached_goal"]
+        and miss_ratio < MISS_RATIO_MAX
+        and quiet_p99 is not None
+        and quiet_p99 <= LATENESS_P99_MAX_MS
+    )
     return result
 
 
@@ -293,7 +305,8 @@ def main() -> int:
             r = run_size(n, work)
             results.append(r)
             print(
-                f"N={n:3d}  real time {'yes' if r['realtime'] else 'NO '}  misses "
+                f"N={n:3d}  real time {'yes' if r['realtime'] else 'NO '} "
+                f"(without stalls {'yes' if r['realtime_without_stalls'] else 'no'})  misses "
                 f"{100 * r['deadline_miss_ratio']:.2f} %  lateness p50/p99 "
                 f"{_f(r['tick_lateness_p50_ms'])}/{_f(r['tick_lateness_p99_ms'])} ms  "
                 f"CPU/companion {_f(r['cpu_per_companion_pct'], '.1f')} %  s latency p50/p99 "
@@ -311,15 +324,20 @@ def main() -> int:
                 f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms",
                 flush=True,
             )
-            if not r["realtime"] and not args.all:
+            # A size that fails even without the stalls' ticks fails on its own cost: so would
+            # every larger one.
+            if not r["realtime_without_stalls"] and not r["realtime"] and not args.all:
                 break
     ok = [r["followers"] for r in results if r["realtime"]]
+    ok_quiet = [r["followers"] for r in results if r["realtime_without_stalls"]]
     last = results[-1]
     best = next((r for r in results if r["followers"] == max(ok)), last) if ok else last
     print(
         json.dumps(
             {
                 "max_realtime_followers": max(ok) if ok else 0,
+                # Not the criterion: the largest N real time on the ticks that met no stall.
+                "max_realtime_followers_without_stalls": max(ok_quiet) if ok_quiet else 0,
                 "cpu_per_companion_pct": best["cpu_per_companion_pct"],
                 "s_latency_p50_ms": best["s_latency_p50_ms"],
                 "s_latency_p99_ms": best["s_latency_p99_ms"],
