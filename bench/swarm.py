@@ -26,7 +26,8 @@ process at once. The tick lateness is reported as measured (the headline and the
 criterion) and again without the ticks that overlapped such a stall
 (``*_without_stalls``, clearly a different figure: what the companions' own scheduling costs),
 and ``max_realtime_followers_without_stalls`` is the largest N that meets the criterion on those
-ticks (misses as measured). At large N the swarm's own load starves the probe too, so that figure
+ticks and on the misses that met no stall (read off the series: a tick that overran skips the
+next). At large N the swarm's own load starves the probe too, so that figure
 flatters the swarm there; it tracks the code's cost from run to run, it does not replace the
 criterion.
 
@@ -146,6 +147,30 @@ def _flight_rows(run: Path, i: int) -> np.ndarray:
     return s[s[:, COL["phase"]] == Phase.FLYING.code]
 
 
+def flight_misses(
+    rows: np.ndarray, period_s: float, stalls: list[tuple[float, float]]
+) -> tuple[int, int, int, int]:
+    """Deadline misses in formation flight of one follower, read off its series (every tick's
+    row, in order): a tick that overran skips the next tick(s) (`companion.clock.run_every`), so
+    the scheduled times (start - lateness) of consecutive rows are more than one period apart.
+    Returns (flight ticks, their misses, misses whose tick and overrun met a stall, flight ticks
+    that met a stall)."""
+    flying = rows[:, COL["phase"]] == Phase.FLYING.code
+    start = rows[:, COL["t"]]
+    sched = start - rows[:, COL["lateness"]]
+    missed = np.diff(sched) > 1.5 * period_s
+    # A miss spans its tick's scheduled time up to the start of the next tick that ran.
+    met = hoststall.overlapping(sched[:-1], start[1:], stalls, STALL_MARGIN_S)
+    ticks_met = hoststall.overlapping(sched, start, stalls, STALL_MARGIN_S)
+    in_flight = flying[:-1]
+    return (
+        int(flying.sum()),
+        int((missed & in_flight).sum()),
+        int((missed & met & in_flight).sum()),
+        int((ticks_met & flying).sum()),
+    )
+
+
 def run_size(n: int, work: Path) -> dict[str, Any]:
     table = scenario(n)
     cfg = parse(table)
@@ -203,6 +228,13 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     ]
     ticks = sum(int(s["loop"]["ticks"]) for s in summaries[1:])
     misses = sum(int(s["loop"]["deadline_misses"]) for s in summaries[1:])
+    counted = [
+        flight_misses(read_series(series_path(run / "vehicles", i, "f64")), cfg.swarm.dt_s,
+                      host["stalls"])
+        for i in range(1, n + 1)
+    ]  # fmt: skip
+    quiet_misses = sum(m - m_met for _, m, m_met, _ in counted)
+    quiet_ticks = sum(t - t_met for t, _, _, t_met in counted)
     rows = np.concatenate([_flight_rows(run, i) for i in range(1, n + 1)])
     late = rows[:, COL["lateness"]]
     stalled = hoststall.overlapping(
@@ -231,6 +263,9 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "tick_lateness_p99_ms_without_stalls": (
             float(np.percentile(quiet, 99) * 1e3) if quiet.size else None
         ),
+        # Not the criterion: formation-flight misses (from the series) that met no stall, over
+        # the ticks that met none.
+        "deadline_miss_ratio_without_stalls": quiet_misses / quiet_ticks if quiet_ticks else None,
         "ticks_meeting_stalls_pct": 100.0 * float(stalled.mean()) if stalled.size else None,
         "stall_s_during_flight": stall_s,
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
@@ -248,11 +283,13 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     result["realtime"] = bool(
         result["reached_goal"] and miss_ratio < MISS_RATIO_MAX and p99_late <= LATENESS_P99_MAX_MS
     )
-    # Not the criterion: the same test on the ticks that met no stall (the misses as measured).
+    # Not the criterion: the same test on the ticks (and misses) that met no stall.
     quiet_p99 = result["tick_lateness_p99_ms_without_stalls"]
+    quiet_ratio = result["deadline_miss_ratio_without_stalls"]
     result["realtime_without_stalls"] = bool(
         result["reached_goal"]
-        and miss_ratio < MISS_RATIO_MAX
+        and quiet_ratio is not None
+        and quiet_ratio < MISS_RATIO_MAX
         and quiet_p99 is not None
         and quiet_p99 <= LATENESS_P99_MAX_MS
     )
@@ -278,6 +315,10 @@ def baseline_lateness_ms(seconds: float = 10.0) -> dict[str, float]:
     )
     s = json.loads(res.stdout.strip().splitlines()[-1])
     return {"p50_ms": s["lateness_p50_ms"], "p99_ms": s["lateness_p99_ms"]}
+
+
+def _pct(ratio: float | None) -> str:
+    return "n/a" if ratio is None else f"{100 * ratio:.2f}"
 
 
 def _f(x: float | None, spec: str = ".2f") -> str:
@@ -319,8 +360,9 @@ def main() -> int:
             print(
                 f"        stalls (probe off the CPU > 2 ms) {r['stall_s_during_flight']:.2f} s of "
                 f"the flight, met by {_f(r['ticks_meeting_stalls_pct'], '.1f')} % of ticks; "
-                f"lateness p99 without those ticks {_f(r['tick_lateness_p99_ms_without_stalls'])}"
-                f" ms (not the criterion); probe wake-up p50/p99 "
+                f"without those ticks lateness p99 {_f(r['tick_lateness_p99_ms_without_stalls'])}"
+                f" ms, misses {_pct(r['deadline_miss_ratio_without_stalls'])} % (not the "
+                f"criterion); probe wake-up p50/p99 "
                 f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms",
                 flush=True,
             )
