@@ -142,11 +142,6 @@ def _leader_events(run: Path) -> list[str]:
         return []
 
 
-def _flight_rows(run: Path, i: int) -> np.ndarray:
-    s = read_series(series_path(run / "vehicles", i, "f64"))
-    return s[s[:, COL["phase"]] == Phase.FLYING.code]
-
-
 def flight_misses(
     rows: np.ndarray, period_s: float, stalls: list[tuple[float, float]]
 ) -> tuple[int, int, int, int]:
@@ -228,14 +223,11 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     ]
     ticks = sum(int(s["loop"]["ticks"]) for s in summaries[1:])
     misses = sum(int(s["loop"]["deadline_misses"]) for s in summaries[1:])
-    counted = [
-        flight_misses(read_series(series_path(run / "vehicles", i, "f64")), cfg.swarm.dt_s,
-                      host["stalls"])
-        for i in range(1, n + 1)
-    ]  # fmt: skip
+    series = [read_series(series_path(run / "vehicles", i, "f64")) for i in range(1, n + 1)]
+    counted = [flight_misses(s, cfg.swarm.dt_s, host["stalls"]) for s in series]
     quiet_misses = sum(m - m_met for _, m, m_met, _ in counted)
     quiet_ticks = sum(t - t_met for t, _, _, t_met in counted)
-    rows = np.concatenate([_flight_rows(run, i) for i in range(1, n + 1)])
+    rows = np.concatenate([s[s[:, COL["phase"]] == Phase.FLYING.code] for s in series])
     late = rows[:, COL["lateness"]]
     stalled = hoststall.overlapping(
         rows[:, COL["t"]] - late, rows[:, COL["t"]], host["stalls"], STALL_MARGIN_S

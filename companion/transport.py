@@ -92,8 +92,8 @@ RECONNECT_MAX_MS = 1000  # ... backing off to at most this period
 # default is ten threads (two per pool), and a message hops between them: on a VM each hop to
 # a sleeping thread is a wake-up costing tens of microseconds of CPU. A companion moves ~100
 # small messages a second, the router ~3,000; one application thread (receiving, routing, our
-# callbacks) and one transmit thread carry that with a third fewer wake-ups (the swarm
-# benchmark measures it). A ZENOH_RUNTIME set by the user wins.
+# callbacks) and one transmit thread carry that with a third (companion) to a half (router)
+# fewer thread wake-ups. A ZENOH_RUNTIME set by the user wins.
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME_DEFAULT = (
     "(app: (worker_threads: 1), tx: (worker_threads: 1), "
