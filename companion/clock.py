@@ -242,6 +242,8 @@ async def run_every(
         # Ticks whose scheduled time passed while this one ran are skipped, not queued.
         due = next_t + period
         missed = math.floor((ended - due) / period) + 1 if ended > due else 0
+        if missed and math.isfinite(end):  # only the ticks the loop would still have run
+            missed = min(missed, math.ceil((end - t0) / period) - 1 - k)
         stats.record(max(0.0, began - next_t), ended - began, missed)
         if missed and stats.deadline_misses % 100 == 1:  # the first miss, then every 100th
             log.debug(

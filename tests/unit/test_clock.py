@@ -164,6 +164,27 @@ def test_run_every_skips_overrun_ticks_and_keeps_the_phase() -> None:
     assert stats.max_duration_s == 0.3125
 
 
+def test_run_every_counts_no_skips_past_its_end() -> None:
+    """The last tick overrunning `until` skips nothing: every slot is ticked or skipped, once."""
+
+    async def main() -> LoopStats:
+        clock = ManualClock(0.0)
+
+        def tick(t: float) -> None:
+            if t == 1.0:  # the last slot before until = 1.125
+                clock.advance(0.3125)
+
+        task = asyncio.create_task(run_every(0.125, clock, tick, until=1.125))
+        await asyncio.sleep(0)
+        for _ in range(30):
+            await clock.step(0.0625)
+        return await task
+
+    stats = asyncio.run(main())
+    assert stats.ticks == 9  # 0, 0.125, ..., 1.0
+    assert stats.skipped == 0 and stats.deadline_misses == 0
+
+
 def test_run_every_records_lateness() -> None:
     async def main() -> LoopStats:
         clock = ManualClock(0.0)
