@@ -1,7 +1,8 @@
 """`companion`: one vehicle's companion process (leader or follower by config).
 
     companion run CONFIG --vehicle ID [--mavlink URL] [--zenoh ENDPOINT]
-                  [--backend pymavlink|mavsdk] [--out DIR] [--log-level LEVEL]
+                  [--backend pymavlink|mavsdk] [--out DIR] [--rt-priority N]
+                  [--log-level LEVEL]
 
 The role comes from the config (vehicle 0 leads, 1..N follow). `--mavlink` takes MAVSDK-style
 URLs (``udpin://:14541``, ``udpout://host:port``, ``tcpout://host:5760``,
@@ -28,6 +29,7 @@ from companion.cli_common import (
     setup_logging,
 )
 from companion.errors import ConfigError
+from companion.sched import RT_PRIORITY_MAX, RT_PRIORITY_MIN, check_rt_priority
 
 _ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -78,7 +80,23 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="folder for this vehicle's logs (time series, events, .tlog, summary)",
     )
+    run.add_argument(
+        "--rt-priority",
+        type=_rt_priority,
+        metavar="N",
+        help="fly the control loop under SCHED_FIFO priority N (1..99; needs root, "
+        "CAP_SYS_NICE or an rtprio limit; default: normal priority)",
+    )
     return p  # fmt: skip
+
+
+def _rt_priority(text: str) -> int:
+    try:
+        return check_rt_priority(int(text))
+    except ValueError as exc:  # not an integer, or out of range
+        raise argparse.ArgumentTypeError(
+            f"expected an integer {RT_PRIORITY_MIN}..{RT_PRIORITY_MAX}, got {text!r}"
+        ) from exc
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -110,6 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 zenoh_endpoint=args.zenoh,
                 backend=args.backend,
                 out_dir=args.out,
+                rt_priority=args.rt_priority,
             )
         )
 

@@ -84,6 +84,7 @@ from companion.lifecycle import (
 from companion.obstacles import obstacles_from_config
 from companion.params import Layout, reference_derivatives
 from companion.reference import leader_signal, reconstruct, signal_size
+from companion.sched import check_rt_priority, realtime
 from companion.topology import Schedule
 from companion.tracker import RepulsionField, obstacle_repulsion
 from companion.transport import StatusSample, Transport
@@ -340,12 +341,20 @@ class Companion:
         *,
         clock: Clock | None = None,
         out_dir: Path | None = None,
+        rt_priority: int | None = None,
     ) -> None:
         n = cfg.n_followers
         if not 0 <= vehicle_id <= n:
             raise ConfigError(f"--vehicle: expected a vehicle id in 0..{n}, got {vehicle_id}")
+        if rt_priority is not None:
+            try:
+                check_rt_priority(rt_priority)
+            except ValueError as exc:
+                raise ConfigError(f"--rt-priority: {exc}") from None
         self.cfg = cfg
         self.id = vehicle_id
+        self.rt_priority = rt_priority
+        self.scheduling = "normal"  # what the control loop ran at (`companion.sched.realtime`)
         self.role = role_of(vehicle_id)
         self.link = link
         self.net = net
@@ -493,13 +502,16 @@ class Companion:
             helpers.append(tg.create_task(self._publisher(), name="publisher"))
         dt = self.cfg.swarm.dt_s
         start = phased_start(self.clock.now(), dt, self._phase(0.0))
-        helpers.append(
-            tg.create_task(
-                run_every(dt, self.clock, self._tick, stats=self.loop_stats, start=start),
-                name="control",
+        # The loop's thread is real-time while it flies (`companion.sched`): the control tick,
+        # the leader's publisher and the link reads run on it; the planner does not.
+        with realtime(self.rt_priority) as self.scheduling:
+            helpers.append(
+                tg.create_task(
+                    run_every(dt, self.clock, self._tick, stats=self.loop_stats, start=start),
+                    name="control",
+                )
             )
-        )
-        await self._finished.wait()
+            await self._finished.wait()
         self._control_running = False
         for task in helpers:
             task.cancel()
@@ -1012,6 +1024,7 @@ class Companion:
             "reason": self.sup.reason,
             "start_time": self.start_time,
             "loop": self.loop_stats.summary(),
+            "scheduling": self.scheduling,
             "messages": self.net.counters(),
             "columns": list(SERIES_COLUMNS),
             # Age of each new leader message when this follower's tick first used it (s(t)
@@ -1084,10 +1097,12 @@ async def run_companion(
     backend: str = "pymavlink",
     out_dir: Path | None = None,
     clock: Clock | None = None,
+    rt_priority: int | None = None,
 ) -> int:
     """`companion run`: open the vehicle link and the swarm network, fly, return the exit code.
 
-    SIGINT/SIGTERM request a clean stop (land, flush the logs, exit 130)."""
+    SIGINT/SIGTERM request a clean stop (land, flush the logs, exit 130). ``rt_priority`` runs
+    the control loop under SCHED_FIFO at that priority while it flies (`companion.sched`)."""
     from companion.vehicle_link import open_link  # noqa: PLC0415
 
     clock = clock if clock is not None else WallClock()
@@ -1103,7 +1118,9 @@ async def run_companion(
     net = open_swarm_net(cfg, vehicle_id, zenoh_endpoint, clock)
     loop = asyncio.get_running_loop()
     try:
-        node = Companion(cfg, vehicle_id, link, net, clock=clock, out_dir=out_dir)
+        node = Companion(
+            cfg, vehicle_id, link, net, clock=clock, out_dir=out_dir, rt_priority=rt_priority
+        )
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, node.request_stop)
         return await node.run()

@@ -11,6 +11,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SHELL = {
     "companion.clock", "companion.transport", "companion.vehicle_link", "companion.link_pymavlink",
     "companion.link_mavsdk", "companion.node", "companion.cli", "companion.cli_common",
+    "companion.sched",
 }  # fmt: skip
 # I/O, concurrency and the middleware belong to the shell
 FORBIDDEN_IN_CORE = {"asyncio", "socket", "threading", "zenoh", "pymavlink", "mavsdk", "logging",
