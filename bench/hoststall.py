@@ -2,10 +2,12 @@
 
 On a shared VM the host now and then keeps every process off the CPU for tens of milliseconds.
 A probe process sleeps 1 ms in a loop and records every wake-up more than 2 ms late as a stall
-(wall-clock start and end). A benchmark reports its figures as measured, and again without the
-samples whose interval overlapped a stall: a separate figure (what the code itself costs), never
-a replacement. The probe judges the host, not the code under test: code that is merely slow makes
-its own samples late without any stall being recorded.
+(wall-clock start and end). When permitted it runs under SCHED_FIFO `PROBE_RT_PRIORITY`, above the
+companions' real-time control loops (`sitl.launch`), so that no work of ours keeps it waiting: what
+it records is the host's doing (or the kernel's), not the swarm's load. A benchmark reports its
+figures as measured, and again without the samples whose interval overlapped a stall: a separate
+figure (what the code itself costs), never a replacement. The probe judges the host, not the code
+under test: code that is merely slow makes its own samples late without any stall being recorded.
 """
 
 from __future__ import annotations
@@ -18,8 +20,16 @@ from typing import Any
 
 import numpy as np
 
+PROBE_RT_PRIORITY = 50  # `sitl.launch.COMPANION_RT_PRIORITY` is 10
+
 PROBE = """
-import json, signal, time
+import json, os, signal, time
+realtime = False
+try:  # above the companions' control loops: then only the host keeps it off the CPU
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
+    realtime = True
+except (AttributeError, OSError):  # not Linux, or not permitted: normal priority
+    pass
 stop = []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 late, stalls = [], []
@@ -34,8 +44,9 @@ late.sort()
 n = max(len(late) - 1, 0)
 print(json.dumps({"p50": late[n // 2] if late else None,
                   "p99": late[int(0.99 * n)] if late else None,
-                  "max": late[-1] if late else None, "stalls": stalls}))
-"""
+                  "max": late[-1] if late else None, "stalls": stalls,
+                  "realtime": realtime}))
+""".replace("PRIORITY", str(PROBE_RT_PRIORITY))
 
 
 def start() -> subprocess.Popen[str]:
@@ -53,7 +64,7 @@ def stop(probe: subprocess.Popen[str]) -> dict[str, Any]:
     try:
         return dict(json.loads(out.strip().splitlines()[-1]))
     except (IndexError, json.JSONDecodeError):
-        return {"p50": None, "p99": None, "max": None, "stalls": []}
+        return {"p50": None, "p99": None, "max": None, "stalls": [], "realtime": False}
 
 
 def overlapping(

@@ -61,8 +61,9 @@ from bench import hoststall  # noqa: E402
 from companion.config import load, parse, to_table  # noqa: E402
 from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
+from companion.sched import realtime_permitted  # noqa: E402
 from companion.wire import HEADER, WireError, decode  # noqa: E402
-from sitl.launch import read_series, write_scenario  # noqa: E402
+from sitl.launch import COMPANION_RT_PRIORITY, read_series, write_scenario  # noqa: E402
 from sitl.ports import loopback_overrides  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
@@ -260,6 +261,9 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "deadline_miss_ratio_without_stalls": quiet_misses / quiet_ticks if quiet_ticks else None,
         "ticks_meeting_stalls_pct": 100.0 * float(stalled.mean()) if stalled.size else None,
         "stall_s_during_flight": stall_s,
+        "probe_realtime": bool(host.get("realtime")),
+        # What the followers' control loops ran at (`companion.sched`), e.g. "SCHED_FIFO 10".
+        "follower_scheduling": sorted({str(s.get("scheduling")) for s in summaries[1:]}),
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
         "probe_wakeup_p99_ms": None if host["p99"] is None else 1e3 * host["p99"],
         "cpu_per_companion_pct": float(np.mean(cpu)) if cpu else None,
@@ -290,15 +294,20 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
 
 def baseline_lateness_ms(seconds: float = 10.0) -> dict[str, float]:
     """Tick lateness of an empty 20 Hz loop (`companion.clock.run_every`) in a process of its
-    own, before the swarm runs: what this machine's load alone costs the real-time criterion."""
+    own, before the swarm runs, at the companions' scheduling (`sitl.launch`: SCHED_FIFO when
+    permitted): what this machine's load alone costs the real-time criterion."""
+    rt = COMPANION_RT_PRIORITY if realtime_permitted(COMPANION_RT_PRIORITY) else None
     code = (
         "import asyncio, json\n"
         "from companion.clock import LoopStats, WallClock, run_every\n"
+        "from companion.sched import realtime\n"
         "async def main():\n"
         "    st = LoopStats(0.05)\n"
-        "    task = asyncio.ensure_future(run_every(0.05, WallClock(), lambda t: None, stats=st))\n"
-        f"    await asyncio.sleep({seconds})\n"
-        "    task.cancel()\n"
+        f"    with realtime({rt}):\n"
+        "        loop = run_every(0.05, WallClock(), lambda t: None, stats=st)\n"
+        "        task = asyncio.ensure_future(loop)\n"
+        f"        await asyncio.sleep({seconds})\n"
+        "        task.cancel()\n"
         "    print(json.dumps(st.summary()))\n"
         "asyncio.run(main())\n"
     )
@@ -355,7 +364,9 @@ def main() -> int:
                 f"without those ticks lateness p99 {_f(r['tick_lateness_p99_ms_without_stalls'])}"
                 f" ms, misses {_pct(r['deadline_miss_ratio_without_stalls'])} % (not the "
                 f"criterion); probe wake-up p50/p99 "
-                f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms",
+                f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms "
+                f"({'real-time' if r['probe_realtime'] else 'normal priority'}); follower "
+                f"loops at {', '.join(r['follower_scheduling'])}",
                 flush=True,
             )
             # A size that fails even without the stalls' ticks fails on its own cost: so would
