@@ -2,9 +2,10 @@
 
 On a shared VM the host now and then keeps every process off the CPU for tens of milliseconds.
 A probe process sleeps 1 ms in a loop and records every wake-up more than 2 ms late as a stall
-(wall-clock start and end). When permitted it runs under SCHED_FIFO `PROBE_RT_PRIORITY`, above the
-companions' real-time control loops (`sitl.launch`), so that no work of ours keeps it waiting: what
-it records is the host's doing (or the kernel's), not the swarm's load. A benchmark reports its
+(wall-clock start and end). When permitted it runs under SCHED_FIFO `PROBE_RT_PRIORITY`, above
+everything the benchmarks start (the simulated world's nice -10, a companion's `--rt-priority`), so
+that no work of ours keeps it waiting: what it records is the host's doing (or the kernel's), not
+the load under test. A benchmark reports its
 figures as measured, and again without the samples whose interval overlapped a stall: a separate
 figure (what the code itself costs), never a replacement. The probe judges the host, not the code
 under test: code that is merely slow makes its own samples late without any stall being recorded.
@@ -20,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-PROBE_RT_PRIORITY = 50  # `sitl.launch.COMPANION_RT_PRIORITY` is 10
+PROBE_RT_PRIORITY = 50
 
 PROBE = """
 import json, os, signal, time
 realtime = False
-try:  # above the companions' control loops: then only the host keeps it off the CPU
+try:  # above all our work: then only the host (or the kernel) keeps it off the CPU
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
     realtime = True
 except (AttributeError, OSError):  # not Linux, or not permitted: normal priority

@@ -61,9 +61,8 @@ from bench import hoststall  # noqa: E402
 from companion.config import load, parse, to_table  # noqa: E402
 from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
-from companion.sched import realtime_permitted  # noqa: E402
 from companion.wire import HEADER, WireError, decode  # noqa: E402
-from sitl.launch import COMPANION_RT_PRIORITY, read_series, write_scenario  # noqa: E402
+from sitl.launch import read_series, write_scenario  # noqa: E402
 from sitl.ports import loopback_overrides  # noqa: E402
 
 SIZES = (4, 8, 12, 16, 20, 24)
@@ -294,20 +293,15 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
 
 def baseline_lateness_ms(seconds: float = 10.0) -> dict[str, float]:
     """Tick lateness of an empty 20 Hz loop (`companion.clock.run_every`) in a process of its
-    own, before the swarm runs, at the companions' scheduling (`sitl.launch`: SCHED_FIFO when
-    permitted): what this machine's load alone costs the real-time criterion."""
-    rt = COMPANION_RT_PRIORITY if realtime_permitted(COMPANION_RT_PRIORITY) else None
+    own, before the swarm runs: what this machine's load alone costs the real-time criterion."""
     code = (
         "import asyncio, json\n"
         "from companion.clock import LoopStats, WallClock, run_every\n"
-        "from companion.sched import realtime\n"
         "async def main():\n"
         "    st = LoopStats(0.05)\n"
-        f"    with realtime({rt}):\n"
-        "        loop = run_every(0.05, WallClock(), lambda t: None, stats=st)\n"
-        "        task = asyncio.ensure_future(loop)\n"
-        f"        await asyncio.sleep({seconds})\n"
-        "        task.cancel()\n"
+        "    task = asyncio.ensure_future(run_every(0.05, WallClock(), lambda t: None, stats=st))\n"
+        f"    await asyncio.sleep({seconds})\n"
+        "    task.cancel()\n"
         "    print(json.dumps(st.summary()))\n"
         "asyncio.run(main())\n"
     )

@@ -9,8 +9,7 @@ which then stops the others in order):
    serves (these two, the simulated world, run ahead of the companions in the scheduler when
    permitted: `WORLD_NICE`);
 3. one ``companion run --vehicle i`` per vehicle (`companion.node`), vehicle i on
-   ``udpin://127.0.0.1:<sitl.mavlink_base_port + i>`` and the router's endpoint, its control
-   loop under SCHED_FIFO when permitted (``--rt-priority``, `COMPANION_RT_PRIORITY`).
+   ``udpin://127.0.0.1:<sitl.mavlink_base_port + i>`` and the router's endpoint.
 
 Every process reads the same resolved scenario (``scenario.toml`` in the run folder, checked to
 load back to the same config) and writes into the run folder: ``logs/<process>.log``,
@@ -56,7 +55,6 @@ from companion.formation import formation_directions
 from companion.lifecycle import Phase
 from companion.mavlink_url import default_vehicle_url
 from companion.node import SERIES_COLUMNS, series_path
-from companion.sched import realtime_permitted
 from companion.topology import Schedule
 from sitl.runlog import ReplanRecord, RunLog, RunRecorder, new_run_dir, write_run
 
@@ -73,17 +71,16 @@ STOP_GRACE_S = 20.0  # a process asked to stop gets this long before SIGKILL
 COMPANION_STOP_S = 75.0  # companions land before they exit on SIGINT
 POLL_S = 0.25
 # The simulated world (vehicles and network) must keep real time even when the software under
-# test loads the CPU (25 companions on two cores): behind it, every vehicle lags its reference,
-# heartbeats time out and the injected delays grow. So, when we may (root, CAP_SYS_NICE, rtprio):
-# - the SITL and the router run at a negative nice value, ahead of every other normal process
-#   (the companions' start-up, planners, Zenoh threads, logs);
-# - each companion's control loop runs under SCHED_FIFO (`companion.sched`): a tick is a short
-#   burst, ~1-2 ms of CPU every period, so that it no longer waits for a core behind the world's
-#   work (24 followers: missed deadlines 4.7 % -> 1.3 %, medians of `bench.swarm`), while the
-#   ticks together leave the world most of the machine (about half at 24 followers). Should the
-#   ticks alone ever need more, the SITL logs that it fell behind real time.
+# test saturates the CPU (25 companions on two cores): behind it, every vehicle lags its reference,
+# heartbeats time out and the injected delays grow. So the SITL and the router run ahead of the
+# companions in the scheduler, when we may (root: a negative nice value), and an overloaded
+# machine shows up where it belongs, in the companions' timing.
+# The companions stay at normal priority here, though `companion run --rt-priority` exists: under
+# SCHED_FIFO the 24-follower benchmark missed ~1 % of its deadlines instead of 4.7 % (medians),
+# but the control loops then ran ahead of the world, and when the host lent the VM less CPU the
+# SITL starved (heartbeats stopped for 3 s and every companion failed: 2 of 12 8-follower runs);
+# with the world under SCHED_FIFO above them, the router once delivered seconds late.
 WORLD_NICE = -10
-COMPANION_RT_PRIORITY = 10
 PROGRESS_PERIOD_S = 1.0
 MAX_GAP_S = 0.5  # a series gap longer than this is missing data (NaN), not interpolated
 EDGE_S = 0.1  # a grid time this close to a series' first or last sample takes it (2 ticks at 20 Hz)
@@ -359,11 +356,6 @@ class Swarm:
 
     def start_companions(self) -> None:
         logs = self.run_dir / "logs"
-        rt: list[str] = []
-        if realtime_permitted(COMPANION_RT_PRIORITY):
-            rt = ["--rt-priority", str(COMPANION_RT_PRIORITY)]
-        else:
-            log.info("companions at normal priority (SCHED_FIFO needs root, CAP_SYS_NICE, rtprio)")
         base = self.cfg.sitl.mavlink_base_port
         for i in range(self.cfg.n_followers + 1):
             backend = "mavsdk" if i in self.mavsdk_vehicles else self.backend
@@ -374,7 +366,6 @@ class Swarm:
                     "companion.cli", "run", str(self.scenario), "--vehicle", str(i),
                     "--mavlink", url, "--zenoh", self.cfg.network.router_endpoint,
                     "--backend", backend, "--out", str(self.run_dir / "vehicles"),
-                    *rt,
                 ),
                 logs / f"companion-{i}.log",
             )  # fmt: skip

@@ -30,6 +30,7 @@ from companion.link_pymavlink import PymavlinkLink
 from companion.node import Companion, TransportNet, series_path
 from companion.params import Layout
 from companion.reference import signal_size
+from companion.sched import realtime_permitted
 from companion.topology import Schedule
 from companion.transport import LoopbackNetwork
 from companion.wire import Rules
@@ -188,9 +189,10 @@ async def _fly(
     *,
     cut_after_s: float | None = None,
     stop_after_s: float | None = None,
+    rt_priority_1: int | None = None,
 ) -> list[Companion]:
     """Every vehicle's Companion in one event loop; optionally cut the network or stop follower 1
-    that long after the swarm start time."""
+    that long after the swarm start time, or fly follower 1 with a real-time control loop."""
     clock = WallClock()
     network = LoopbackNetwork(cfg.n_followers + 1, deliver=Delivery(cfg, clock.now()))
     delivery: Delivery = network._deliver  # type: ignore[assignment]
@@ -198,7 +200,9 @@ async def _fly(
     for i in range(cfg.n_followers + 1):
         url = f"udpin://127.0.0.1:{cfg.sitl.mavlink_base_port + i}"
         link = PymavlinkLink(url, system_id=i + 1, clock=clock)
-        nodes.append(Companion(cfg, i, link, _net_for(cfg, network, i), clock=clock, out_dir=out))
+        rt = rt_priority_1 if i == 1 else None
+        net = _net_for(cfg, network, i)
+        nodes.append(Companion(cfg, i, link, net, clock=clock, out_dir=out, rt_priority=rt))
 
     async def disturb() -> None:
         while nodes[0].start_time is None:
@@ -235,8 +239,11 @@ def test_swarm_flies_the_short_scenario_over_loopback_transport(
 ) -> None:
     cfg, tmp = sitl_server
     out = tmp / "vehicles"
-    nodes = asyncio.run(_fly(cfg, out))
+    rt = 10 if realtime_permitted(10) else None  # follower 1's loop real-time, where we may
+    nodes = asyncio.run(_fly(cfg, out, rt_priority_1=rt))
     assert [n.exit_code for n in nodes] == [0] * (cfg.n_followers + 1)
+    if rt:
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # restored after follower 1's flight
     assert all(n.sup.phase is Phase.LANDED for n in nodes)
     lead = _series(out, 0)
     flying = lead["phase"] == Phase.FLYING.code
@@ -259,6 +266,7 @@ def test_swarm_flies_the_short_scenario_over_loopback_transport(
         summary = json.loads(series_path(out, i, "json").read_text())
         assert summary["loop"]["ticks"] > 100
         assert summary["messages"]["delivered"] > 50
+        assert summary["scheduling"] == ("SCHED_FIFO 10" if i == 1 and rt else "normal")
 
 
 @pytest.mark.slow

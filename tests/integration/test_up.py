@@ -36,9 +36,8 @@ import numpy as np
 import pytest
 
 from companion.config import ScenarioConfig, load, with_overrides
-from companion.sched import realtime_permitted
 from sitl.batch import simulate
-from sitl.launch import COMPANION_RT_PRIORITY, write_scenario
+from sitl.launch import write_scenario
 from sitl.metrics import compute_metrics
 from sitl.ports import loopback_overrides
 from sitl.runlog import RunLog, read_run
@@ -140,8 +139,6 @@ def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
     _check_bounds(m)
     assert m["corridor_violations"] == 0
     assert m["success"]
-    permitted = realtime_permitted(COMPANION_RT_PRIORITY)
-    rt_scheduling = f"SCHED_FIFO {COMPANION_RT_PRIORITY}" if permitted else "normal"
     # The run folder: per-process logs, per-vehicle series, tlogs, router statistics, report.
     for name in ("logs/router.log", "logs/sitl.log", "router/router_stats.json", "report.md",
                  "timeseries.npz", "replans.json", "events.jsonl", "messages.json"):  # fmt: skip
@@ -152,8 +149,8 @@ def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
         assert (run / "sitl" / f"vehicle{i}.tlog").stat().st_size > 0
         summary = json.loads((run / "vehicles" / f"vehicle-{i}.json").read_text())
         assert summary["exit_code"] == 0
-        # The control loops flew under SCHED_FIFO wherever this user may grant it.
-        assert summary["scheduling"] == rt_scheduling
+        # `sitl up` keeps the companions at normal priority, below the world (`sitl.launch`).
+        assert summary["scheduling"] == "normal"
     assert m["messages"]["sent"] > 0 and m["messages"]["delivered"] > 0
     assert "goal reached" in res.stderr
     _compare_with_batch(cfg, run)
