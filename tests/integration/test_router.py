@@ -411,7 +411,13 @@ def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) ->
                     for s in samples
                     if (s.receiver, s.sender) == (i, j) and t0 <= s.scheduled - epoch < t1
                 )
-                assert (n > 0) == bool(receive[i, j]), (t0, m, i, j, n)
+                if n == 0 and receive[i, j]:
+                    # Nothing to deliver if the sender sent nothing that could arrive in the
+                    # window (a host stall of the sending process can outlast it).
+                    sent_in = [t for v, _, t in sent if v == j and t0 <= t - epoch < t1 - d_bar]
+                    assert not sent_in, (t0, m, i, j, len(sent_in))
+                else:
+                    assert (n > 0) == bool(receive[i, j]), (t0, m, i, j, n)
     assert stats["dropped"]["inactive"] > 0
     # And what we observe: it arrived while the edge was on (2 ms transit allowed; see the
     # delay test for why a few percent may arrive late on a shared host).

@@ -83,6 +83,26 @@ def sitl_up(
     )
 
 
+def world_fell_behind(run: Path) -> bool:
+    """Whether the SITL lost real time in this run (`sitl.serve` re-anchors after a lag, so the
+    vehicles froze while the wall-clock references moved on): the host, not the swarm."""
+    log = run / "logs" / "sitl.log"
+    return log.exists() and "behind real time" in log.read_text(encoding="utf-8")
+
+
+def sitl_up_in_real_time(
+    cfg_path: Path, out: Path, *extra: str
+) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """`sitl up`, run once more (into a new folder) if the simulated world could not keep real
+    time: its metrics then judge the host's stalls, not the swarm. The second run counts."""
+    res = sitl_up(cfg_path, out, *extra)
+    if res.returncode != 2 and world_fell_behind(out):
+        print(f"{out}: the SITL fell behind real time (host stall); running once more")
+        out = out.with_name(out.name + "-again")
+        res = sitl_up(cfg_path, out, *extra)
+    return res, out
+
+
 def _metrics(run: Path) -> dict[str, Any]:
     return json.loads((run / "metrics.json").read_text())
 
@@ -132,8 +152,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
 
 def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
     cfg_path, cfg = up_config(tmp_path, SHORT)
-    run = tmp_path / "run"
-    res = sitl_up(cfg_path, run, "--no-plots")
+    res, run = sitl_up_in_real_time(cfg_path, tmp_path / "run", "--no-plots")
     assert res.returncode == 0, res.stderr[-3000:]
     m = _metrics(run)
     _check_bounds(m)
@@ -158,8 +177,7 @@ def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
 
 def test_paper_scenario_end_to_end(tmp_path: Path) -> None:
     cfg_path, cfg = up_config(tmp_path, PAPER)
-    run = tmp_path / "run"
-    res = sitl_up(cfg_path, run)
+    res, run = sitl_up_in_real_time(cfg_path, tmp_path / "run")
     m = _metrics(run)
     _check_bounds(m)
     batch = compute_metrics(simulate(cfg, np.random.default_rng(cfg.swarm.seed)), cfg)
