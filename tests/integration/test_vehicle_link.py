@@ -71,6 +71,7 @@ class FakeAutopilot(asyncio.DatagramProtocol):
         self.mav = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
         self.transport: asyncio.DatagramTransport | None = None
         self.t = 0.0
+        self.sent = 0  # datagrams sent to the companion
         self.armed = False
         self.mode = POSCTL if self.autopilot == PX4 else STABILIZE
         self.pos = np.zeros(3)
@@ -96,6 +97,7 @@ class FakeAutopilot(asyncio.DatagramProtocol):
     def send(self, msg: Any) -> None:
         assert self.transport is not None
         self.transport.sendto(msg.pack(self.mav), ("127.0.0.1", self.companion_port))
+        self.sent += 1
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         for msg in self.mav.parse_buffer(data) or []:
@@ -422,21 +424,22 @@ def test_udp_link_reads_on_the_loop_when_asked() -> None:
     """Over UDP no reader thread wakes per datagram: `telemetry()` reads what arrived since."""
 
     async def main() -> tuple[list[str], int, int]:
-        async with fake_vehicle(autopilot=PX4) as (_fake, url):
+        async with fake_vehicle(autopilot=PX4) as (fake, url):
             link = PymavlinkLink(url, system_id=1)
             try:
                 await link.connect(5.0, 0)
                 readers = [t.name for t in threading.enumerate() if t.name.startswith("mavlink-rx")]
-                before = link.telemetry().messages_received
+                before, sent = link.telemetry().messages_received, fake.sent
                 await asyncio.sleep(0.5)  # 50 Hz position stream, nobody reading
-                after = link.telemetry().messages_received
-                return readers, before, after
+                read = link.telemetry().messages_received - before
+                return readers, read, fake.sent - sent
             finally:
                 await link.close()
 
-    readers, before, after = run(main())
+    readers, read, sent = run(main())
     assert readers == []
-    assert after - before >= 10  # half a second of the 50 Hz stream (25), read in one call
+    assert sent >= 2  # several datagrams waited on the socket (~25 unless the host stalled) ...
+    assert read == sent  # ... and one call read them all
 
 
 def test_ardupilot_guided_takeoff_waits_for_the_ekf() -> None:
