@@ -2,13 +2,15 @@
 
 On a shared VM the host now and then keeps every process off the CPU for tens of milliseconds.
 A probe process sleeps 1 ms in a loop and records every wake-up more than 2 ms late as a stall
-(wall-clock start and end). When permitted it runs under SCHED_FIFO `PROBE_RT_PRIORITY`, above
-everything the benchmarks start (the simulated world's nice -10, a companion's `--rt-priority`), so
-that no work of ours keeps it waiting: what it records is the host's doing (or the kernel's), not
-the load under test. A benchmark reports its
-figures as measured, and again without the samples whose interval overlapped a stall: a separate
-figure (what the code itself costs), never a replacement. The probe judges the host, not the code
-under test: code that is merely slow makes its own samples late without any stall being recorded.
+(wall-clock start and end). A benchmark reports its figures as measured, and again without the
+samples whose interval overlapped a stall: a separate figure (what the code itself costs), never
+a replacement. The probe judges the host, not the code under test: code that is merely slow makes
+its own samples late without any stall being recorded.
+
+The probe runs at normal priority, so that heavy load of ours can delay it too (the swarm
+benchmark says so). Under SCHED_FIFO it would see only the host's stalls, but, preempting
+everything 1,000 times a second, it slowed the swarm it watched: 24 followers missed 13.6 % of
+their deadlines instead of 7.5 % and the SITL fell behind real time (two runs each).
 """
 
 from __future__ import annotations
@@ -21,16 +23,8 @@ from typing import Any
 
 import numpy as np
 
-PROBE_RT_PRIORITY = 50
-
 PROBE = """
-import json, os, signal, time
-realtime = False
-try:  # above all our work: then only the host (or the kernel) keeps it off the CPU
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
-    realtime = True
-except (AttributeError, OSError):  # not Linux, or not permitted: normal priority
-    pass
+import json, signal, time
 stop = []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 late, stalls = [], []
@@ -45,9 +39,8 @@ late.sort()
 n = max(len(late) - 1, 0)
 print(json.dumps({"p50": late[n // 2] if late else None,
                   "p99": late[int(0.99 * n)] if late else None,
-                  "max": late[-1] if late else None, "stalls": stalls,
-                  "realtime": realtime}))
-""".replace("PRIORITY", str(PROBE_RT_PRIORITY))
+                  "max": late[-1] if late else None, "stalls": stalls}))
+"""
 
 
 def start() -> subprocess.Popen[str]:
@@ -65,7 +58,7 @@ def stop(probe: subprocess.Popen[str]) -> dict[str, Any]:
     try:
         return dict(json.loads(out.strip().splitlines()[-1]))
     except (IndexError, json.JSONDecodeError):
-        return {"p50": None, "p99": None, "max": None, "stalls": [], "realtime": False}
+        return {"p50": None, "p99": None, "max": None, "stalls": []}
 
 
 def overlapping(

@@ -260,7 +260,6 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "deadline_miss_ratio_without_stalls": quiet_misses / quiet_ticks if quiet_ticks else None,
         "ticks_meeting_stalls_pct": 100.0 * float(stalled.mean()) if stalled.size else None,
         "stall_s_during_flight": stall_s,
-        "probe_realtime": bool(host.get("realtime")),
         # What the followers' control loops ran at (`companion.sched`), e.g. "SCHED_FIFO 10".
         "follower_scheduling": sorted({str(s.get("scheduling")) for s in summaries[1:]}),
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
@@ -358,8 +357,7 @@ def main() -> int:
                 f"without those ticks lateness p99 {_f(r['tick_lateness_p99_ms_without_stalls'])}"
                 f" ms, misses {_pct(r['deadline_miss_ratio_without_stalls'])} % (not the "
                 f"criterion); probe wake-up p50/p99 "
-                f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms "
-                f"({'real-time' if r['probe_realtime'] else 'normal priority'}); follower "
+                f"{_f(r['probe_wakeup_p50_ms'])}/{_f(r['probe_wakeup_p99_ms'])} ms; follower "
                 f"loops at {', '.join(r['follower_scheduling'])}",
                 flush=True,
             )
