@@ -3,12 +3,12 @@
 A tick is a short burst (~1-2 ms of CPU every period); what ruins its timing is waiting for a core
 behind ordinary work. On two cores shared by 25 companions, the SITL and the router (the
 24-follower `bench.swarm`), the followers missed 4.7 % of their deadlines at normal priority and
-~1 % under SCHED_FIFO (medians). So, like an autopilot's own control threads, a companion's
-control loop may run under SCHED_FIFO: `companion run --rt-priority N`. It is opt-in because the
-loop then runs ahead of every normal process on its computer: where that computer also simulates
-the world, the SITL starved when the host lent the VM less CPU (`sitl.launch`, which therefore
-leaves its companions at normal priority); on a companion computer, run the MAVLink router or
-anything else the flight depends on at least as high.
+1.3 % under SCHED_FIFO (medians of 11 and 12 runs). So, like an autopilot's own control threads,
+a companion's control loop may run under SCHED_FIFO: `companion run --rt-priority N`. It is
+opt-in because the loop then runs ahead of every normal process on its computer: where that
+computer also simulates the world, the SITL starved when the host lent the VM less CPU
+(`sitl.launch`, which therefore leaves its companions at normal priority); on a companion
+computer, run the MAVLink router or anything else the flight depends on at least as high.
 
 Only the thread that enters it is real-time, and only while it flies: it enters with
 ``SCHED_RESET_ON_FORK``, so that every thread it starts (the planner's and the link's workers,

@@ -76,7 +76,7 @@ POLL_S = 0.25
 # companions in the scheduler, when we may (root: a negative nice value), and an overloaded
 # machine shows up where it belongs, in the companions' timing.
 # The companions stay at normal priority here, though `companion run --rt-priority` exists: under
-# SCHED_FIFO the 24-follower benchmark missed ~1 % of its deadlines instead of 4.7 % (medians),
+# SCHED_FIFO the 24-follower benchmark missed 1.3 % of its deadlines instead of 4.7 % (medians),
 # but the control loops then ran ahead of the world, and when the host lent the VM less CPU the
 # SITL starved (heartbeats stopped for 3 s and every companion failed: 2 of 12 8-follower runs);
 # with the world under SCHED_FIFO above them, the router once delivered seconds late.
