@@ -36,6 +36,7 @@ from companion.transport import (
     ZenohTransport,
     enqueue_callback,
     open_session,
+    rx_key,
     rx_subscription,
     tx_key,
 )
@@ -253,10 +254,16 @@ class Senders:
 def swarm(name: str, endpoint: str) -> Iterator[tuple[Senders, Receivers]]:
     senders = Senders(name, endpoint, N + 1)
     receivers = Receivers(name, endpoint, range(1, N + 1))
+    checker = open_session("client", endpoint)
     try:
-        time.sleep(0.5)  # the subscriptions reach the router
+        # Routed both ways before anyone sends: every sender's publisher matches the router's
+        # tx/* subscriber, and a publisher on rx/<i>/0 matches receiver i's subscription (which
+        # the router knows, since it told this session). A fixed pause lost a first message once.
+        probes = [checker.declare_publisher(rx_key(name, i, 0)) for i in range(1, N + 1)]
+        wait_for(lambda: all(p.matching_status.matching for p in senders.pubs + probes))
         yield senders, receivers
     finally:
+        checker.close()
         senders.close()
         receivers.close()
 
