@@ -84,10 +84,11 @@ def sitl_up(
 
 
 def world_fell_behind(run: Path) -> bool:
-    """Whether the SITL lost real time in this run (`sitl.serve` re-anchors after a lag, so the
-    vehicles froze while the wall-clock references moved on): the host, not the swarm."""
-    log = run / "logs" / "sitl.log"
-    return log.exists() and "behind real time" in log.read_text(encoding="utf-8")
+    """Whether the SITL lost real time in this run (its ``overruns``: `sitl.serve` re-anchors
+    after a lag, so the vehicles froze while the wall-clock references moved on): the host, not
+    the swarm."""
+    stats = run / "sitl" / "sitl_stats.json"
+    return stats.exists() and json.loads(stats.read_text(encoding="utf-8"))["overruns"] > 0
 
 
 def sitl_up_in_real_time(
