@@ -14,7 +14,9 @@ or two in-neighbours, switching every 1.2 s):
    the expected deliveries arrive, or a standing queue lifts the median latency above 5 ms).
 
 Alongside, a separate process sleeping 1 ms in a loop measures how late the host itself wakes a
-thread (``host_wakeup_*``) and records every stall over 2 ms. On a shared VM such stalls (tens
+thread (``host_wakeup_*``) and records every stall over 2 ms, and every interval in which the
+hypervisor stole CPU time from the VM (``host_cpu_stolen_s``, `bench/hoststall.py`). On a shared
+VM such stalls (tens
 of ms, several per second, hitting every process) set the tail: each one makes every message
 in flight late. The figures are reported as measured, and again without the samples whose
 flight (sender's stamp to arrival, +- 1 ms) overlapped a host stall (``*_without_host_stalls``).
@@ -236,6 +238,7 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
         "error_ms": 1e3 * np.abs(arrivals - sched),
         "host_wakeup_ms": [1e3 * host[k] for k in ("p50", "p99", "max")],
         "host_stall_s": hoststall.stalled_seconds(host),
+        "host_cpu_stolen_s": host["steal_s"],
         "stalled": stalled,
     }
 
@@ -265,7 +268,8 @@ def host_line(r: dict[str, Any]) -> str:
     share = 100 * float(np.mean(r["stalled"])) if len(r["stalled"]) else 0.0
     return (
         f"host wake-up lateness p50 {p50:.3f} ms, p99 {p99:.2f} ms, max {mx:.1f} ms, "
-        f"stalled {r['host_stall_s']:.2f} s in all, {share:.1f} % of samples in flight then"
+        f"stalled {r['host_stall_s']:.2f} s in all ({r['host_cpu_stolen_s']:.2f} s CPU stolen), "
+        f"{share:.1f} % of samples in flight then"
     )
 
 
@@ -303,6 +307,7 @@ def main() -> int:
     result["router_cpu_percent"] = r["router_cpu_percent"]
     result["host_wakeup_p99_ms"] = r["host_wakeup_ms"][1]
     result["host_stall_s"] = r["host_stall_s"]
+    result["host_cpu_stolen_s"] = r["host_cpu_stolen_s"]
 
     cfg = scenario(sparse_modes(N_FOLLOWERS), delay_max_s=0.1)
     r = run_phase(cfg, 50.0, dur)

@@ -20,7 +20,8 @@ Per N it reports, from the run folder and a probe:
   its next tick, which is up to one period and is reported separately as the age at use).
 
 Alongside each run a probe process sleeps 1 ms in a loop (as in `bench/router.py`) and records
-every interval over 3 ms in which it was kept off the CPU: a stall of the host (a shared VM) or
+every interval over 3 ms in which it was kept off the CPU, and every one in which the hypervisor
+stole CPU time from the VM (``cpu_stolen_s_during_flight``): a stall of the host (a shared VM) or
 of the whole machine (this swarm's own load and anything else running), which delays every
 process at once. The tick lateness is reported as measured (the headline and the real-time
 criterion) and again without the ticks that overlapped such a stall
@@ -236,8 +237,9 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     if rows.size:
         t_lo, t_hi = float(rows[:, COL["t"]].min()), float(rows[:, COL["t"]].max())
         stall_s = sum(max(0.0, min(b, t_hi) - max(a, t_lo)) for a, b in host["stalls"])
+        stolen_s = sum(s for a, b, s in host["steals"] if t_lo <= b and a <= t_hi)
     else:
-        stall_s = 0.0
+        stall_s = stolen_s = 0.0
     cpu = [s["cpu"]["flight_pct"] for s in summaries if "cpu" in s]
     lat = np.asarray(probe.latency if probe is not None else [], dtype=np.float64)
     age = [s["leader_latency_ms"]["p50"] for s in summaries[1:] if s["leader_latency_ms"]["p50"]]
@@ -260,6 +262,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "deadline_miss_ratio_without_stalls": quiet_misses / quiet_ticks if quiet_ticks else None,
         "ticks_meeting_stalls_pct": 100.0 * float(stalled.mean()) if stalled.size else None,
         "stall_s_during_flight": stall_s,
+        "cpu_stolen_s_during_flight": stolen_s,  # by the hypervisor, from our virtual CPUs
         # What the followers' control loops ran at (`companion.sched`), e.g. "SCHED_FIFO 10".
         "follower_scheduling": sorted({str(s.get("scheduling")) for s in summaries[1:]}),
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from bench import hoststall
 from companion.config import ScenarioConfig, with_overrides
 from companion.topology import Schedule
 from companion.transport import (
@@ -70,44 +71,40 @@ def wait_for(cond: Callable[[], Any], timeout: float = WAIT_S, period: float = 0
         time.sleep(period)
 
 
-PROBE_SCRIPT = """
-import sys, time
-end = time.time() + float(sys.argv[1])
-late = []
-while time.time() < end:
-    t = time.time()
-    time.sleep(0.001)
-    late.append(time.time() - t - 0.001)
-late.sort()
-print(late[int(0.99 * (len(late) - 1))])
-"""
-HOST_P99_LIMIT_S = 0.010  # beyond this the host, not the router, decides the timing
+STALL_MARGIN_S = 0.002  # a sample "meets" a host stall if its flight overlaps it +- this
+MIN_UNDISTURBED = 0.5  # judge timing only if at least this share of samples met no stall
+# Of those, the share that must be on time. Not all: the probe, asleep, gets the CPU when the
+# busy router and test process wait for it, so some lateness goes unexplained by the stalls it
+# sees (on the 2-vCPU VM this is developed on, 1-1.3 % of undisturbed samples in bad runs).
+ON_TIME_SHARE = 0.97
 
 
 @contextmanager
-def host_probe(duration_s: float) -> Iterator[dict[str, float]]:
-    """How late the host wakes a sleeping thread while the block runs (a separate process
-    sleeping 1 ms in a loop); the yielded dict receives "p99" (s) when the block ends."""
-    result: dict[str, float] = {}
-    proc = subprocess.Popen(
-        [sys.executable, "-c", PROBE_SCRIPT, str(duration_s)], stdout=subprocess.PIPE, text=True
-    )
+def host_watch() -> Iterator[dict[str, Any]]:
+    """The benchmarks' host-stall probe (bench.hoststall: late wake-ups and stolen CPU) while
+    the block runs; the yielded dict receives its record when the block ends."""
+    record: dict[str, Any] = {}
+    probe = hoststall.start()
     try:
-        yield result
+        yield record
     finally:
-        out, _ = proc.communicate(timeout=duration_s + 30)
-        result["p99"] = float(out)
+        record.update(hoststall.stop(probe))
 
 
-def skip_timing_if_host_overloaded(probe: dict[str, float], detail: Any) -> None:
-    """Timing checks judge the router only when the host itself keeps time: on a host so
-    loaded that a bare sleeping thread wakes more than 10 ms late (p99), skip them, saying so
+def undisturbed(host: dict[str, Any], begin: Any, end: Any, detail: Any) -> np.ndarray:
+    """Which samples' flight [begin, end] (wall clock) met no host stall, (K,) bool. Timing
+    checks judge the router on these alone: on a shared VM the host freezes our processes for
+    tens of milliseconds several times a second, and every message in flight then arrives late
+    whatever the router does. If too few samples are left, skip the timing checks, saying so
     (every other check of the test has run by then)."""
-    if probe["p99"] > HOST_P99_LIMIT_S:
+    quiet = ~hoststall.overlapping(begin, end, host["stalls"], STALL_MARGIN_S)
+    if np.mean(quiet) < MIN_UNDISTURBED:
         pytest.skip(
-            f"host overloaded: a sleeping thread woke {1e3 * probe['p99']:.0f} ms late (p99), "
-            f"timing not judged ({detail})"
+            f"host overloaded: {100 * (1 - np.mean(quiet)):.0f} % of samples in flight during "
+            f"host stalls ({hoststall.stalled_seconds(host):.2f} s stalled, "
+            f"{host['steal_s']:.2f} s CPU stolen); timing not judged ({detail})"
         )
+    return quiet
 
 
 def scenario(paper: ScenarioConfig, name: str, **network: Any) -> ScenarioConfig:
@@ -280,14 +277,17 @@ def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_
     d_bar, loss = 0.05, 0.10
     cfg = scenario(paper_config, "stat", modes=FULL_MESH, delay_max_s=d_bar, loss=loss)
     endpoint = free_endpoint()
-    with router_process(cfg, endpoint, tmp_path), swarm("stat", endpoint) as (tx, rx):
-        with host_probe(3.0) as probe:
-            sent = tx.run(rate_hz=250.0, duration_s=3.0)
-            # a slow host sends fewer in 3 s: top up (bounded) until 10,000 are offered
-            for _ in range(10):
-                if offered_count(sent) >= 10_000:
-                    break
-                sent += tx.run(rate_hz=250.0, duration_s=1.0)
+    with (
+        router_process(cfg, endpoint, tmp_path),
+        swarm("stat", endpoint) as (tx, rx),
+        host_watch() as host,
+    ):
+        sent = tx.run(rate_hz=125.0, duration_s=5.5)
+        # a slow host sends fewer in 3 s: top up (bounded) until 10,000 are offered
+        for _ in range(10):
+            if offered_count(sent) >= 10_000:
+                break
+            sent += tx.run(rate_hz=125.0, duration_s=1.0)
         samples = rx.settled()
     offered = offered_count(sent)
     assert offered >= 10_000
@@ -297,28 +297,24 @@ def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_
     assert abs(measured_loss - loss) <= 0.015, measured_loss
 
     stats = json.loads((tmp_path / "router" / STATS_FILE).read_text())
+    assert stats["dropped"]["loss"] == offered - len(delivered)
+    assert stats["delivered"] == len(delivered) and stats["offered"] == offered
     # The router's own decisions: every drawn delay in [0, d_bar], filling the interval.
     edges = stats["edges"].values()
     assert max(e["delay_max_ms"] for e in edges) <= 1e3 * d_bar
     hist = np.sum([e["delay_hist"] for e in edges], axis=0)
     assert np.all(np.abs(hist / hist.sum() - 0.1) < 0.02), hist  # uniform: 10 % per bin
 
-    # What the receivers see: never early, never before it was sent.
-    delays = np.array([s.arrival - s.stamp for s in samples])
-    applied = np.array([s.scheduled - s.stamp for s in samples])
-    late = np.array([s.arrival - s.scheduled for s in samples])
-    assert delays.min() >= 0.0 and applied.min() >= 0.0 and late.min() >= -1e-4
-    # Within d_bar + 2 ms: on an idle host every sample is. A shared host (the 2-vCPU VM this
-    # suite is developed on) stalls *every* process for 10-50 ms several times a second, which
-    # a bare `time.sleep(0.001)` loop sees as well, and every message in flight during a stall
-    # arrives late; so the test asserts that the typical delivery is on time and most are within
-    # the bound, and `bench/router.py` reports the tail next to the host's own stalls.
-    within = float(np.mean(delays <= d_bar + 0.002))
-    detail = (within, np.percentile(1e3 * late, [50, 90, 99, 100]).round(2))
-    assert stats["dropped"]["loss"] == offered - len(delivered)
-    assert stats["delivered"] == len(delivered) and stats["offered"] == offered
-    skip_timing_if_host_overloaded(probe, detail)
-    assert np.median(late) <= 0.002 and within >= 0.75, detail  # the issue's "+ 2 ms"
+    # What the receivers see: never early, never before it was sent ...
+    stamp, arrival, scheduled = (np.array([getattr(s, k) for s in samples]) for k in
+                                 ("stamp", "arrival", "scheduled"))  # fmt: skip
+    delays, late = arrival - stamp, arrival - scheduled
+    assert delays.min() >= 0.0 and (scheduled - stamp).min() >= 0.0 and late.min() >= -1e-4
+    # ... and within d_bar + 2 ms, unless the host froze our processes while it was in flight.
+    quiet = undisturbed(host, stamp, arrival, np.percentile(1e3 * late, [50, 99]).round(2))
+    within = delays[quiet] <= d_bar + 0.002
+    detail = (float(np.mean(quiet)), np.percentile(1e3 * late[quiet], [50, 99, 100]).round(2))
+    assert np.median(late) <= 0.002 and np.mean(within) >= ON_TIME_SHARE, detail
 
 
 def test_zero_delay_no_loss_exactly_once_in_order(paper_config, tmp_path) -> None:
@@ -350,7 +346,7 @@ def test_fixed_delay_duplication_and_fifo_links(paper_config) -> None:
     router = Router(cfg, listen=endpoint)
     router.start()
     try:
-        with swarm("dup", endpoint) as (tx, rx), host_probe(1.0) as probe:
+        with swarm("dup", endpoint) as (tx, rx), host_watch() as host:
             sent = tx.run(rate_hz=100.0, duration_s=1.0)
             samples = rx.settled()
         stats = router.stats()
@@ -370,8 +366,10 @@ def test_fixed_delay_duplication_and_fifo_links(paper_config) -> None:
     for s in samples:
         copies[(s.receiver, s.sender, s.seq)] = copies.get((s.receiver, s.sender, s.seq), 0) + 1
     assert set(copies.values()) == {1, 2}
-    skip_timing_if_host_overloaded(probe, np.median(applied))
-    assert np.median(applied) - d_bar < 0.002  # fixed: d_bar plus one loopback hop
+    # Fixed: d_bar plus one loopback hop (to the router), where the host did not freeze it.
+    stamps, received = [s.stamp for s in samples], [s.scheduled - d_bar for s in samples]
+    quiet = undisturbed(host, stamps, received, np.median(applied))
+    assert np.median(applied[quiet]) - d_bar < 0.002, np.median(applied[quiet])
 
 
 # --- gating by the topology schedule -------------------------------------------------------
@@ -387,7 +385,7 @@ def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) ->
     router = Router(cfg, listen=endpoint, epoch=epoch)
     router.start()
     try:
-        with swarm("gate", endpoint) as (tx, rx), host_probe(3 * 3 * period) as probe:
+        with swarm("gate", endpoint) as (tx, rx), host_watch() as host:
             time.sleep(max(0.0, epoch - time.time()))
             sent = tx.run(rate_hz=200.0, duration_s=3 * 3 * period)  # every mode three times
             samples = rx.settled()
@@ -396,11 +394,11 @@ def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) ->
         router.stop()
     schedule = Schedule.from_config(cfg.network, N)
     assert samples
-    on_time = 0
-    for s in samples:
+    on_time = np.zeros(len(samples), dtype=bool)
+    for k, s in enumerate(samples):
         # The router's decision: the edge is active when the message is delivered.
         assert schedule.can_receive(s.scheduled - epoch, s.receiver, s.sender), s
-        on_time += schedule.can_receive(s.arrival - epoch - 0.002, s.receiver, s.sender)
+        on_time[k] = schedule.can_receive(s.arrival - epoch - 0.002, s.receiver, s.sender)
     # Every edge of every mode delivered during each of its windows; no other pair ever did
     # (windows the senders covered entirely: under load they may start after the epoch).
     first, last = sent[0][2] - epoch, sent[-1][2] - epoch
@@ -426,10 +424,11 @@ def test_gating_follows_the_schedule_at_delivery_time(paper_config, tmp_path) ->
                 else:
                     assert (n > 0) == bool(receive[i, j]), (t0, m, i, j, n)
     assert stats["dropped"]["inactive"] > 0
-    # And what we observe: it arrived while the edge was on (2 ms transit allowed; see the
-    # delay test for why a few percent may arrive late on a shared host).
-    skip_timing_if_host_overloaded(probe, on_time / len(samples))
-    assert on_time >= 0.9 * len(samples), on_time / len(samples)
+    # And what we observe: it arrived while the edge was on (2 ms transit allowed), where the
+    # host did not freeze the delivery.
+    begin, end = [s.scheduled for s in samples], [s.arrival for s in samples]
+    quiet = undisturbed(host, begin, end, np.mean(on_time))
+    assert np.mean(on_time[quiet]) >= ON_TIME_SHARE, (np.mean(on_time[quiet]), np.mean(quiet))
 
 
 def test_edges_absent_from_every_mode_drop_everything_as_inactive(paper_config) -> None:
