@@ -25,7 +25,9 @@ that is merely slow makes its samples late without any stall being recorded; onl
 router burns could delay the probe, and ``router_cpu_percent`` shows how much it uses. A
 message sent just after a stall, queued behind the backlog the stall left, is *not* excluded.
 The router's own lateness (its put time minus the scheduled time, measured inside the router,
-stalls included) is reported too (``*_router_p99_ms``).
+stalls included) is reported too (``*_router_p99_ms``), and so are the two legs of the d̄ = 0
+latency, split at the router's scheduled time, which is then its arrival time
+(``*_inbound_p99_ms``: sender to router; ``*_outbound_p99_ms``: router to receiver).
 
 Figures go to stdout; the last line is one JSON object with ``added_latency_p50_ms``,
 ``added_latency_p99_ms``, ``delay_error_p99_ms``, ``max_deliveries_per_s`` (and more).
@@ -214,8 +216,8 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
             probe = hoststall.start()
             sent, span = publish_for(name, senders, rate_hz, duration_s)
             cpu1 = cpu_seconds(router["pid"]), time.monotonic()
-            host = hoststall.stop(probe)
             receivers.settle()
+            host = hoststall.stop(probe)  # after the last arrival, which it must judge too
             samples = receivers.take()
         finally:
             for s in senders:
@@ -235,6 +237,9 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
         "router_timing_ms": stats.get("timing_error_ms"),
         "router_cpu_percent": 100 * (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1]),
         "latency_ms": 1e3 * (arrivals - stamps),
+        # With d_bar = 0 the scheduled time is when the router received it: the two legs.
+        "inbound_ms": 1e3 * (sched - stamps),
+        "outbound_ms": 1e3 * (arrivals - sched),
         "error_ms": 1e3 * np.abs(arrivals - sched),
         "host_wakeup_ms": [1e3 * host[k] for k in ("p50", "p99", "max")],
         "host_stall_s": hoststall.stalled_seconds(host),
@@ -299,11 +304,18 @@ def main() -> int:
         f"    without the {int(r['stalled'].sum())} samples in flight during host stalls: "
         f"p50 {pct(quiet, 50):.3f} ms, p99 {pct(quiet, 99):.3f} ms, max {pct(quiet, 100):.2f} ms"
     )
+    inbound, outbound = r["inbound_ms"], r["outbound_ms"]
+    print(
+        f"    legs: sender -> router p50 {pct(inbound, 50):.3f} ms, p99 {pct(inbound, 99):.2f} ms; "
+        f"router -> receiver p50 {pct(outbound, 50):.3f} ms, p99 {pct(outbound, 99):.2f} ms"
+    )
     result["added_latency_p50_ms"] = pct(lat, 50)
     result["added_latency_p99_ms"] = pct(lat, 99)
     result["added_latency_max_ms"] = pct(lat, 100)
     result["added_latency_p99_ms_without_host_stalls"] = pct(quiet, 99)
     result["added_latency_router_p99_ms"] = (r["router_timing_ms"] or {}).get("p99")
+    result["added_latency_inbound_p99_ms"] = pct(inbound, 99)
+    result["added_latency_outbound_p99_ms"] = pct(outbound, 99)
     result["router_cpu_percent"] = r["router_cpu_percent"]
     result["host_wakeup_p99_ms"] = r["host_wakeup_ms"][1]
     result["host_stall_s"] = r["host_stall_s"]
