@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import threading
+import tty
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,9 +96,12 @@ class FakeAutopilot(asyncio.DatagramProtocol):
         self.transport = transport  # type: ignore[assignment]  # the selector transport is one
 
     def send(self, msg: Any) -> None:
-        assert self.transport is not None
-        self.transport.sendto(msg.pack(self.mav), ("127.0.0.1", self.companion_port))
+        self.write(msg.pack(self.mav))
         self.sent += 1
+
+    def write(self, data: bytes) -> None:
+        assert self.transport is not None
+        self.transport.sendto(data, ("127.0.0.1", self.companion_port))
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         for msg in self.mav.parse_buffer(data) or []:
@@ -292,11 +296,7 @@ class FakeAutopilot(asyncio.DatagramProtocol):
                     )
                 )
                 for _ in range(self.garbage_every):
-                    assert self.transport is not None
-                    self.transport.sendto(
-                        b"\xfd\x09garbage-not-mavlink" + os.urandom(12),
-                        ("127.0.0.1", self.companion_port),
-                    )
+                    self.write(b"\xfd\x09garbage-not-mavlink" + os.urandom(12))
             if self.status != mav2.MAV_STATE_BOOT:
                 ms = int(self.t * 1e3)
                 if self.due(mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED) and self.ekf_ok():
@@ -338,6 +338,41 @@ async def fake_vehicle(**kwargs: Any) -> AsyncIterator[tuple[FakeAutopilot, str]
         yield fake, f"udpin://127.0.0.1:{port}"
     finally:
         await fake.stop()
+
+
+class SerialFakeAutopilot(FakeAutopilot):
+    """The same vehicle on a serial line: the master end of a pseudo-terminal, whose slave end
+    (`device`, raw mode, like a USB CDC port) the companion opens as a serial port."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line editing: bytes in, bytes out
+        self.device = os.ttyname(slave)
+        self._slave = slave  # kept open so the line stays up between the companion's opens
+
+    def write(self, data: bytes) -> None:
+        with contextlib.suppress(BlockingIOError):  # nobody reading: the line drops it, as a UART
+            os.write(self.master, data)
+
+    async def start(self) -> None:
+        os.set_blocking(self.master, False)
+        loop = asyncio.get_running_loop()
+        loop.add_reader(self.master, self._read)
+        self._task = asyncio.create_task(self._run())
+
+    def _read(self) -> None:
+        with contextlib.suppress(BlockingIOError):
+            self.datagram_received(os.read(self.master, 4096), ("serial", 0))
+
+    async def stop(self) -> None:
+        asyncio.get_running_loop().remove_reader(self.master)
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        os.close(self.master)
+        os.close(self._slave)
 
 
 def run(coro: Any, timeout_s: float = 30.0) -> Any:
@@ -418,6 +453,29 @@ def test_px4_mission_over_udp() -> None:
     assert 0b100111111000 in masks  # 2552
     assert fake.companion_heartbeats >= 3
     assert all(src == (255, 191) for src in fake.sources)
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_px4_mission_over_a_serial_line(backend: str) -> None:
+    """`serial://DEVICE:BAUD`, as on a companion computer wired to the flight controller's
+    TELEM port: here a pseudo-terminal (pyserial under pymavlink, MAVSDK's own serial port)."""
+
+    async def main() -> tuple[FakeAutopilot, Any]:
+        fake = SerialFakeAutopilot(companion_port=0, autopilot=PX4)
+        await fake.start()
+        link = open_link(backend, f"serial://{fake.device}:921600", system_id=1)
+        try:
+            await fly_mission(link, 2.0, np.array([1.0, -0.5, -2.0]))
+            return fake, link.telemetry()
+        finally:
+            await link.close()
+            await fake.stop()
+
+    fake, tel = run(main(), timeout_s=45.0)
+    assert tel.autopilot is Autopilot.PX4 and not tel.armed
+    assert mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED in fake.intervals  # asked for, not assumed
+    assert fake.setpoints and not fake.armed  # flown in OFFBOARD, landed, disarmed
+    assert fake.companion_heartbeats >= 3
 
 
 def test_udp_link_reads_on_the_loop_when_asked() -> None:
