@@ -73,7 +73,7 @@ STATS_FILE = "router_stats.json"
 ATTACHMENT = struct.Struct("<d")  # the scheduled delivery time, s
 HIST_BINS = 10  # delay histogram bins over [0, d̄]
 TIMING_WINDOW = 20_000  # timing errors kept for the percentiles
-SWITCH_INTERVAL_S = 5e-4  # the router process's GIL switch interval
+SWITCH_INTERVAL_S = 1e-4  # the router process's GIL switch interval
 SEED_STREAM = 5  # the router's generator is default_rng([swarm.seed, SEED_STREAM])
 Clock = Callable[[], float]
 
@@ -503,8 +503,10 @@ def run_router(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
-    # Hand the GIL over within 0.5 ms (default 5 ms): the timer thread must not wait for the
-    # statistics thread's JSON formatting or a Zenoh callback to finish a time slice.
+    # Hand the GIL over within 0.1 ms (default 5 ms): the timer thread must not wait for the
+    # statistics thread's JSON formatting or a Zenoh callback to finish a time slice. 0.1 ms
+    # rather than 0.5 cut the router's own delivery lateness p99 from 1.14 to 0.75 ms (medians
+    # of 4 and 14 alternating `bench.router --quick` runs), at the same CPU.
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
