@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import struct
 import subprocess
@@ -70,6 +71,7 @@ cfg = parse(json.loads(Path(sys.argv[1]).read_text()))
 raise SystemExit(run_router(cfg, listen=sys.argv[2], out_dir=Path(sys.argv[3]),
                             epoch=float(sys.argv[4])))
 """
+REFINE_STEPS = 2  # bisections of the throughput ladder's last doubling (to within 19 %)
 STALL_MARGIN_S = 0.001  # a sample "meets" a host stall if its flight overlaps it +- this
 
 
@@ -341,8 +343,8 @@ def main() -> int:
     result["delivered_delay_max_ms"] = pct(lat, 100)
 
     cfg = scenario(full_mesh(N_FOLLOWERS), delay_max_s=0.0)
-    best, rate = 0.0, 5.0
-    while rate <= 320.0:
+
+    def sustains(rate: float) -> tuple[bool, float]:
         r = run_phase(cfg, rate, min(dur, 4.0))
         # Each follower's message goes to the N - 1 others, the leader's to all N followers.
         rounds = r["sent"] / (N_FOLLOWERS + 1)
@@ -357,10 +359,27 @@ def main() -> int:
             f"{100 * ratio:.1f} % of expected, latency p50 {p50:.2f} ms p99 {p99:.1f} ms; "
             f"{router_line(r)} -> {'sustained' if ok else 'falls behind'}"
         )
+        return ok, per_s
+
+    # Double the rate until the router falls behind, then narrow the gap by bisection (on a
+    # log scale) between the last rate it sustained and the first it did not.
+    best, lo, hi, rate = 0.0, None, None, 5.0
+    while rate <= 320.0:
+        ok, per_s = sustains(rate)
         if not ok:
+            hi = rate
             break
-        best = max(best, per_s)
+        best, lo = max(best, per_s), rate
         rate *= 2
+    for _ in range(REFINE_STEPS):
+        if lo is None or hi is None:
+            break
+        mid = math.sqrt(lo * hi)
+        ok, per_s = sustains(mid)
+        if ok:
+            best, lo = max(best, per_s), mid
+        else:
+            hi = mid
     result["max_deliveries_per_s"] = best
     result["load_average_end"] = os.getloadavg()[0]
     print(json.dumps(result))
