@@ -40,7 +40,6 @@ import argparse
 import json
 import math
 import os
-import struct
 import subprocess
 import sys
 import tempfile
@@ -55,8 +54,8 @@ import zenoh
 
 from bench import hoststall
 from companion.config import ScenarioConfig, load, to_table, with_overrides
-from companion.transport import enqueue_callback, open_session, rx_subscription, tx_key
-from companion.wire import HEADER, Kind, encode
+from companion.transport import open_session, tx_key
+from companion.wire import Kind, encode
 from sitl.ports import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,37 +135,73 @@ def router_process(cfg: ScenarioConfig, endpoint: str, epoch: float) -> Iterator
         result["stats"] = json.loads(stats_file.read_text()) if stats_file.exists() else {}
 
 
+RECEIVER_SCRIPT = """
+import json, struct, sys, time
+from companion.transport import enqueue_callback, open_session, rx_subscription
+from companion.wire import HEADER
+name, endpoint, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+samples = []  # (payload, attachment, arrival); appends are atomic, so no lock
+def on(sample):
+    t = time.time()
+    att = sample.attachment
+    samples.append((sample.payload.to_bytes(), None if att is None else att.to_bytes(), t))
+sessions = [open_session("client", endpoint) for _ in range(n)]
+subs = [s.declare_subscriber(rx_subscription(name, i), enqueue_callback(on))
+        for i, s in enumerate(sessions, start=1)]
+print("ready", flush=True)
+taken = 0
+for line in sys.stdin:
+    if line.strip() == "settle":  # until nothing more arrives for 0.3 s (at most 5 s)
+        deadline, count = time.monotonic() + 5.0, -1
+        while len(samples) != count and time.monotonic() < deadline:
+            count = len(samples)
+            time.sleep(0.3)
+        print("settled", flush=True)
+        continue
+    end = len(samples)
+    rows = [(HEADER.unpack_from(p)[5], struct.unpack("<d", a)[0] if a else float("nan"), t)
+            for p, a, t in samples[taken:end]]
+    taken = end
+    print(json.dumps(rows), flush=True)
+for s in sessions:
+    s.close()
+"""
+
+
 class Receivers:
-    """One client session per receiver; callbacks only record (payload, attachment, arrival)."""
+    """The followers' receiving ends: a process of their own with one client session per
+    receiver, as companions receive in processes apart from the senders (in this process, their
+    callbacks would queue behind the 25 senders' puts for one Zenoh thread and the GIL).
+    Callbacks only record (sender's stamp, scheduled time, arrival)."""
 
-    def __init__(self, name: str, endpoint: str, ids: range) -> None:
-        self.samples: list[tuple[bytes, bytes | None, float]] = []
-        self.sessions = [open_session("client", endpoint) for _ in ids]
-        self.subs = [
-            s.declare_subscriber(rx_subscription(name, i), enqueue_callback(self._on))
-            for s, i in zip(self.sessions, ids, strict=True)
-        ]
+    def __init__(self, name: str, endpoint: str, n: int) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", RECEIVER_SCRIPT, name, endpoint, str(n)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )  # fmt: skip
+        if self._ask(None) != "ready":
+            raise RuntimeError("receivers did not start")
 
-    def _on(self, sample: zenoh.Sample) -> None:
-        t = time.time()
-        att = sample.attachment
-        self.samples.append((sample.payload.to_bytes(), None if att is None else att.to_bytes(), t))
+    def _ask(self, command: str | None) -> str:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        if command is not None:
+            self.proc.stdin.write(command + "\n")
+            self.proc.stdin.flush()
+        return self.proc.stdout.readline().strip()
 
-    def settle(self, quiet_s: float = 0.3, limit_s: float = 5.0) -> None:
-        """Wait until nothing more arrives for `quiet_s` (at most `limit_s`)."""
-        deadline = time.monotonic() + limit_s
-        count = -1
-        while len(self.samples) != count and time.monotonic() < deadline:
-            count = len(self.samples)
-            time.sleep(quiet_s)
+    def settle(self) -> None:
+        """Wait until nothing more arrives for 0.3 s (at most 5 s)."""
+        self._ask("settle")
 
-    def take(self) -> list[tuple[bytes, bytes | None, float]]:
-        out, self.samples = self.samples, []
-        return out
+    def take(self) -> np.ndarray:
+        """What arrived since the last take: (K, 3) stamp, scheduled, arrival (s)."""
+        return np.array(json.loads(self._ask("take")), dtype=np.float64).reshape(-1, 3)
 
     def close(self) -> None:
-        for s in self.sessions:
-            s.close()
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=10)
 
 
 def publish_for(
@@ -209,7 +244,7 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
     endpoint = free_endpoint()
     epoch = time.time()
     with router_process(cfg, endpoint, epoch) as router:
-        receivers = Receivers(name, endpoint, range(1, N_FOLLOWERS + 1))
+        receivers = Receivers(name, endpoint, N_FOLLOWERS)
         senders = [open_session("client", endpoint) for _ in range(N_FOLLOWERS + 1)]
         try:
             time.sleep(0.5)  # let the subscriptions propagate to the router
@@ -226,9 +261,7 @@ def run_phase(cfg: ScenarioConfig, rate_hz: float, duration_s: float) -> dict[st
                 s.close()
             receivers.close()
     stats = router["stats"]
-    stamps = np.array([HEADER.unpack_from(p)[5] for p, _, _ in samples])
-    arrivals = np.array([t for _, _, t in samples])
-    sched = np.array([struct.unpack("<d", a)[0] if a else np.nan for _, a, _ in samples])
+    stamps, sched, arrivals = samples.T
     # Samples in flight while the host stalled every process (seen by the wake-up probe).
     stalled = hoststall.overlapping(stamps, arrivals, host["stalls"], STALL_MARGIN_S)
     return {
