@@ -283,7 +283,7 @@ def test_delays_within_bound_and_loss_rate_over_10000_samples(paper_config, tmp_
         host_watch() as host,
     ):
         sent = tx.run(rate_hz=125.0, duration_s=5.5)
-        # a slow host sends fewer in 3 s: top up (bounded) until 10,000 are offered
+        # 16 edges x 125 Hz x 5.5 s = 11,000 offered; a slow host sends fewer: top up (bounded)
         for _ in range(10):
             if offered_count(sent) >= 10_000:
                 break
