@@ -16,9 +16,8 @@ or two in-neighbours, switching every 1.2 s):
 Alongside, a separate process sleeping 1 ms in a loop measures how late the host itself wakes a
 thread (``host_wakeup_*``) and records every stall over 2 ms, and every interval in which the
 hypervisor stole CPU time from the VM (``host_cpu_stolen_s``, `bench/hoststall.py`). On a shared
-VM such stalls (tens
-of ms, several per second, hitting every process) set the tail: each one makes every message
-in flight late. The figures are reported as measured, and again without the samples whose
+VM such stalls (tens of ms, several per second, hitting every process) set the tail: each one
+makes every message in flight late. The figures are reported as measured, and again without the samples whose
 flight (sender's stamp to arrival, +- 1 ms) overlapped a host stall (``*_without_host_stalls``).
 The exclusion judges the host, not the router: the probe is a process of its own, so a router
 that is merely slow makes its samples late without any stall being recorded; only CPU the
