@@ -17,16 +17,17 @@ Alongside, a separate process sleeping 1 ms in a loop measures how late the host
 thread (``host_wakeup_*``) and records every stall over 2 ms, and every interval in which the
 hypervisor stole CPU time from the VM (``host_cpu_stolen_s``, `bench/hoststall.py`). On a shared
 VM such stalls (tens of ms, several per second, hitting every process) set the tail: each one
-makes every message in flight late. The figures are reported as measured, and again without the samples whose
-flight (sender's stamp to arrival, +- 1 ms) overlapped a host stall (``*_without_host_stalls``).
-The exclusion judges the host, not the router: the probe is a process of its own, so a router
-that is merely slow makes its samples late without any stall being recorded; only CPU the
-router burns could delay the probe, and ``router_cpu_percent`` shows how much it uses. A
-message sent just after a stall, queued behind the backlog the stall left, is *not* excluded.
-The router's own lateness (its put time minus the scheduled time, measured inside the router,
-stalls included) is reported too (``*_router_p99_ms``), and so are the two legs of the d̄ = 0
-latency, split at the router's scheduled time, which is then its arrival time
-(``*_inbound_p99_ms``: sender to router; ``*_outbound_p99_ms``: router to receiver).
+makes every message in flight late. The figures are reported as measured, and again without the
+samples whose flight (sender's stamp to arrival, +- 1 ms) overlapped a host stall
+(``*_without_host_stalls``). The exclusion judges the host, not the router: the probe is a
+process of its own, so a router that is merely slow makes its samples late without any stall
+being recorded; only CPU the router burns could delay the probe, and ``router_cpu_percent``
+shows how much it uses. A message sent just after a stall, queued behind the backlog the stall
+left, is *not* excluded. The router's own lateness (its put time minus the scheduled time,
+measured inside the router, stalls included) is reported too (``*_router_p99_ms``), and so are
+the two legs of the d̄ = 0 latency, split at the router's scheduled time, which is then its
+arrival time (``*_inbound_p99_ms``: sender to router; ``*_outbound_p99_ms``: router to
+receiver).
 
 Figures go to stdout; the last line is one JSON object with ``added_latency_p50_ms``,
 ``added_latency_p99_ms``, ``delay_error_p99_ms``, ``max_deliveries_per_s`` (and more).
