@@ -264,7 +264,9 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
         "stall_s_during_flight": stall_s,
         "cpu_stolen_s_during_flight": stolen_s,  # by the hypervisor, from our virtual CPUs
         # What the followers' control loops ran at (`companion.sched`), e.g. "SCHED_FIFO 10".
-        "follower_scheduling": sorted({str(s.get("scheduling")) for s in summaries[1:]}),
+        "follower_scheduling": sorted(
+            {f"{s.get('scheduling')}, {s.get('time_slice')}" for s in summaries[1:]}
+        ),
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
         "probe_wakeup_p99_ms": None if host["p99"] is None else 1e3 * host["p99"],
         "cpu_per_companion_pct": float(np.mean(cpu)) if cpu else None,

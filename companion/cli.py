@@ -29,7 +29,12 @@ from companion.cli_common import (
     setup_logging,
 )
 from companion.errors import ConfigError
-from companion.sched import RT_PRIORITY_MAX, RT_PRIORITY_MIN, check_rt_priority
+from companion.sched import (
+    RT_PRIORITY_MAX,
+    RT_PRIORITY_MIN,
+    check_rt_priority,
+    check_slice,
+)
 
 _ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -87,7 +92,29 @@ def _parser() -> argparse.ArgumentParser:
         help="fly the control loop under SCHED_FIFO priority N (1..99; needs root, "
         "CAP_SYS_NICE or an rtprio limit; default: normal priority)",
     )
+    run.add_argument(
+        "--slice-ms",
+        type=_slice_ms,
+        default=0.0,
+        metavar="MS",
+        help="ask the kernel for time slices of MS ms (0.1..100), so that the control loop "
+        "preempts longer-running work on this computer when it wakes (Linux 6.12+, no privilege "
+        "needed; default 0: the kernel's slices)",
+    )
     return p  # fmt: skip
+
+
+def _slice_ms(text: str) -> float:
+    try:
+        ms = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of milliseconds, got {text!r}"
+        ) from None
+    try:
+        return 1e3 * check_slice(1e-3 * ms)
+    except ValueError as exc:  # out of range
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("time slice: ")) from exc
 
 
 def _rt_priority(text: str) -> int:
@@ -129,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 backend=args.backend,
                 out_dir=args.out,
                 rt_priority=args.rt_priority,
+                slice_s=1e-3 * args.slice_ms,
             )
         )
 

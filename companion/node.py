@@ -84,7 +84,7 @@ from companion.lifecycle import (
 from companion.obstacles import obstacles_from_config
 from companion.params import Layout, reference_derivatives
 from companion.reference import leader_signal, reconstruct, signal_size
-from companion.sched import check_rt_priority, realtime
+from companion.sched import check_rt_priority, check_slice, realtime, time_slice
 from companion.topology import Schedule
 from companion.tracker import RepulsionField, obstacle_repulsion
 from companion.transport import StatusSample, Transport
@@ -342,6 +342,7 @@ class Companion:
         clock: Clock | None = None,
         out_dir: Path | None = None,
         rt_priority: int | None = None,
+        time_slice: str = "default slice",
     ) -> None:
         n = cfg.n_followers
         if not 0 <= vehicle_id <= n:
@@ -355,6 +356,7 @@ class Companion:
         self.id = vehicle_id
         self.rt_priority = rt_priority
         self.scheduling = "normal"  # what the control loop ran at (`companion.sched.realtime`)
+        self.time_slice = time_slice  # what the process asked for and got (`sched.time_slice`)
         self.role = role_of(vehicle_id)
         self.link = link
         self.net = net
@@ -1025,6 +1027,7 @@ class Companion:
             "start_time": self.start_time,
             "loop": self.loop_stats.summary(),
             "scheduling": self.scheduling,
+            "time_slice": self.time_slice,
             "messages": self.net.counters(),
             "columns": list(SERIES_COLUMNS),
             # Age of each new leader message when this follower's tick first used it (s(t)
@@ -1098,11 +1101,14 @@ async def run_companion(
     out_dir: Path | None = None,
     clock: Clock | None = None,
     rt_priority: int | None = None,
+    slice_s: float = 0.0,
 ) -> int:
     """`companion run`: open the vehicle link and the swarm network, fly, return the exit code.
 
     SIGINT/SIGTERM request a clean stop (land, flush the logs, exit 130). ``rt_priority`` runs
-    the control loop under SCHED_FIFO at that priority while it flies (`companion.sched`)."""
+    the control loop under SCHED_FIFO at that priority while it flies; ``slice_s`` (0: the
+    kernel's default) is the time slice asked for the whole process, before any of its threads
+    starts, so that they all inherit it (`companion.sched`)."""
     from companion.vehicle_link import open_link  # noqa: PLC0415
 
     clock = clock if clock is not None else WallClock()
@@ -1110,6 +1116,11 @@ async def run_companion(
         raise ConfigError(
             f"--vehicle: expected a vehicle id in 0..{cfg.n_followers}, got {vehicle_id}"
         )
+    try:
+        check_slice(slice_s)
+    except ValueError as exc:
+        raise ConfigError(f"--slice-ms: {exc}") from None
+    slicing = time_slice(slice_s) if slice_s else "default slice"
     tlog = None
     if out_dir is not None and backend == "pymavlink":
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -1119,7 +1130,14 @@ async def run_companion(
     loop = asyncio.get_running_loop()
     try:
         node = Companion(
-            cfg, vehicle_id, link, net, clock=clock, out_dir=out_dir, rt_priority=rt_priority
+            cfg,
+            vehicle_id,
+            link,
+            net,
+            clock=clock,
+            out_dir=out_dir,
+            rt_priority=rt_priority,
+            time_slice=slicing,
         )
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, node.request_stop)

@@ -16,27 +16,48 @@ through the loop's default executor) and any child process begins at normal prio
 tens of milliseconds never preempts a tick. A runaway real-time loop cannot lock the machine up:
 the kernel's RT throttling (``kernel.sched_rt_runtime_us``, 95 % by default) always leaves the
 rest to normal work.
+
+Without any privilege, a companion may also ask the kernel for short time slices
+(`time_slice`, ``companion run --slice-ms``). Linux 6.12+ (EEVDF) gives a task that wants short
+slices earlier virtual deadlines, so when it wakes it preempts a task that wants long ones
+instead of queueing behind it; its share of the CPU is unchanged (that is what nice values set).
+That is the case of one control loop beside heavy work on its computer (vision, mapping): under
+three busy loops on two cores, a 5 ms sleep loop's wake-up lateness p99 fell from 2.6-3.1 ms to
+0.23-0.43 ms with 0.1 ms slices (`bench/wakeup.py`, medians of 5 and 7 rounds). It is opt-in because it does not help 25 companions sharing two
+cores with the SITL: they preempt one another and the world instead, and in the 24-follower
+`bench.swarm` CPU per companion rose from 3.9-4.2 % to 4.3-4.9 % and deadline misses from
+0.06-0.44 % to 0.08-7.8 % (four alternating pairs). Older kernels accept the request and ignore
+it, which the summary then says.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
+import platform
 import resource
 from collections.abc import Iterator
 
 __all__ = [
     "RT_PRIORITY_MAX",
     "RT_PRIORITY_MIN",
+    "SLICE_MAX_S",
+    "SLICE_MIN_S",
     "check_rt_priority",
+    "check_slice",
+    "current_slice_s",
     "realtime",
     "realtime_permitted",
+    "time_slice",
 ]
 
 log = logging.getLogger(__name__)
 
 RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99  # SCHED_FIFO's range on Linux
+SLICE_MIN_S, SLICE_MAX_S = 1e-4, 0.1  # the custom slices EEVDF accepts (it clamps to them)
 
 
 def check_rt_priority(priority: int) -> int:
@@ -95,3 +116,115 @@ def realtime(priority: int | None) -> Iterator[str]:
         yield f"SCHED_FIFO {priority}"
     finally:
         os.sched_setscheduler(0, before[0], before[1])
+
+
+# --- time slices (sched_setattr's sched_runtime for a normal thread, Linux 6.12+) --------------
+
+# sched_setattr / sched_getattr by machine; no wrapper in os, and glibc has none before 2.41.
+_SYSCALLS = {
+    "x86_64": (314, 315),
+    "aarch64": (274, 275),
+    "riscv64": (274, 275),
+    "armv7l": (380, 381),
+    "i686": (351, 352),
+}
+_NORMAL_POLICIES = {
+    getattr(os, name) for name in ("SCHED_OTHER", "SCHED_BATCH") if hasattr(os, name)
+}
+
+
+class _SchedAttr(ctypes.Structure):
+    """`struct sched_attr` (SCHED_ATTR_SIZE_VER1, 56 bytes)."""
+
+    _fields_ = [
+        ("size", ctypes.c_uint32),
+        ("sched_policy", ctypes.c_uint32),
+        ("sched_flags", ctypes.c_uint64),
+        ("sched_nice", ctypes.c_int32),
+        ("sched_priority", ctypes.c_uint32),
+        ("sched_runtime", ctypes.c_uint64),
+        ("sched_deadline", ctypes.c_uint64),
+        ("sched_period", ctypes.c_uint64),
+        ("sched_util_min", ctypes.c_uint32),
+        ("sched_util_max", ctypes.c_uint32),
+    ]
+
+
+def check_slice(seconds: float) -> float:
+    """`seconds` if it is 0 (the kernel's default slice) or a slice EEVDF accepts, else
+    ValueError naming the range."""
+    if isinstance(seconds, bool) or not isinstance(seconds, int | float):
+        raise ValueError(f"time slice: expected a number of seconds, got {seconds!r}")
+    if seconds != 0 and not SLICE_MIN_S <= seconds <= SLICE_MAX_S:
+        raise ValueError(
+            f"time slice: expected 0 (the kernel's default) or {1e3 * SLICE_MIN_S:g}.."
+            f"{1e3 * SLICE_MAX_S:g} ms, got {1e3 * seconds:g} ms"
+        )
+    return float(seconds)
+
+
+def _syscall(index: int) -> tuple[ctypes.CDLL, int] | None:
+    numbers = _SYSCALLS.get(platform.machine())
+    if numbers is None or not hasattr(os, "sched_setscheduler"):
+        return None
+    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True), numbers[index]
+
+
+def _get_attr() -> _SchedAttr:
+    call = _syscall(1)
+    if call is None:
+        raise OSError(f"sched_getattr is not known on {platform.system()} {platform.machine()}")
+    libc, number = call
+    attr = _SchedAttr()
+    if libc.syscall(number, 0, ctypes.byref(attr), ctypes.sizeof(attr), 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"sched_getattr: {os.strerror(err)}")
+    return attr
+
+
+def current_slice_s() -> float | None:
+    """The calling thread's time slice in seconds as the kernel reports it (its custom slice, or
+    the default one); None where it reports none (kernels before 6.12, threads not at a normal
+    policy)."""
+    try:
+        attr = _get_attr()
+    except OSError:
+        return None
+    if attr.sched_policy not in _NORMAL_POLICIES or attr.sched_runtime == 0:
+        return None
+    return attr.sched_runtime * 1e-9
+
+
+def time_slice(seconds: float) -> str:
+    """Ask the kernel to run the calling thread, and every thread and process it starts
+    afterwards, in time slices of `seconds` (0: the kernel's default). Best effort: the nice
+    value and policy stay as they are.
+
+    Returns what the thread runs in, for the logs and the summary: ``"slice 0.1 ms"``,
+    ``"default slice"``, or ``"default slice (<why not>)"`` when the system could not or would not
+    (one warning)."""
+    check_slice(seconds)
+    try:
+        attr = _get_attr()
+        if attr.sched_policy not in _NORMAL_POLICIES:
+            return "default slice (not a normal-policy thread)"
+        attr.size = ctypes.sizeof(attr)
+        attr.sched_flags = 0
+        attr.sched_runtime = round(seconds * 1e9)
+        libc, number = _syscall(0)  # type: ignore[misc]  # _get_attr found the machine's numbers
+        if libc.syscall(number, 0, ctypes.byref(attr), 0) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"sched_setattr: {os.strerror(err)}")
+    except OSError as exc:
+        why = str(exc.strerror or exc) if exc.errno else str(exc)
+        log.warning("time slice left at the kernel's default: %s", why)
+        return f"default slice ({why})"
+    if seconds == 0:
+        return "default slice"
+    got = current_slice_s()
+    if got is None or abs(got - seconds) > 1e-9:
+        why = f"Linux {platform.release()} ignores custom slices (they need 6.12+)"
+        log.info("time slice left at the kernel's default: %s", why)
+        return f"default slice ({why})"
+    log.info("time slice %.3g ms", 1e3 * got)
+    return f"slice {1e3 * got:.3g} ms"

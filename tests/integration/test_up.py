@@ -171,6 +171,7 @@ def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
         assert summary["exit_code"] == 0
         # `sitl up` keeps the companions at normal priority, below the world (`sitl.launch`).
         assert summary["scheduling"] == "normal"
+        assert summary["time_slice"] == "default slice"
     assert m["messages"]["sent"] > 0 and m["messages"]["delivered"] > 0
     assert "goal reached" in res.stderr
     _compare_with_batch(cfg, run)
