@@ -36,7 +36,11 @@ The last line of output is one JSON object with at least ``max_realtime_follower
 ``cpu_per_companion_pct``, ``s_latency_p50_ms`` and ``s_latency_p99_ms`` (those three at the
 largest N that ran), plus the per-N details.
 
-    .venv/bin/python -m bench.swarm [--sizes 4,8,16,24] [--all] [--keep DIR]
+``--slice-ms MS`` runs the companions in time slices of MS ms (`companion.sched.time_slice`),
+for comparing against the default; the followers' slice is in each run's
+``follower_scheduling``.
+
+    .venv/bin/python -m bench.swarm [--sizes 4,8,16,24] [--all] [--keep DIR] [--slice-ms MS]
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench import hoststall  # noqa: E402
+from companion.cli_common import slice_ms  # noqa: E402
 from companion.config import load, parse, to_table  # noqa: E402
 from companion.lifecycle import Phase  # noqa: E402
 from companion.node import SERIES_COLUMNS, series_path  # noqa: E402
@@ -167,7 +172,7 @@ def flight_misses(
     )
 
 
-def run_size(n: int, work: Path) -> dict[str, Any]:
+def run_size(n: int, work: Path, slice_ms: float = 0.0) -> dict[str, Any]:
     table = scenario(n)
     cfg = parse(table)
     cfg_path = write_scenario(cfg, work / f"bench{n}.toml")
@@ -176,7 +181,7 @@ def run_size(n: int, work: Path) -> dict[str, Any]:
     t0 = time.monotonic()
     proc = subprocess.Popen(
         [sys.executable, "-m", "sitl.cli", "--log-level", "WARNING", "up", str(cfg_path),
-         "--out", str(run), "--no-plots"],
+         "--out", str(run), "--no-plots", "--slice-ms", f"{slice_ms:g}"],
         stdout=out, stderr=subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
     probe = None
@@ -329,6 +334,12 @@ def main() -> int:
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="follower counts to try")
     ap.add_argument("--keep", type=Path, help="keep the run folders here")
     ap.add_argument("--all", action="store_true", help="run every size, even after a failure")
+    ap.add_argument(
+        "--slice-ms",
+        type=slice_ms,
+        default=0.0,
+        help="the companions' time slice (`sitl up --slice-ms`; default 0: the kernel's)",
+    )
     args = ap.parse_args()
     sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
     baseline = baseline_lateness_ms()
@@ -342,7 +353,7 @@ def main() -> int:
         work = args.keep if args.keep is not None else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         for n in sizes:
-            r = run_size(n, work)
+            r = run_size(n, work, args.slice_ms)
             results.append(r)
             print(
                 f"N={n:3d}  real time {'yes' if r['realtime'] else 'NO '} "

@@ -27,14 +27,10 @@ from companion.cli_common import (
     limit_math_threads,
     load_config,
     setup_logging,
+    slice_ms,
 )
 from companion.errors import ConfigError
-from companion.sched import (
-    RT_PRIORITY_MAX,
-    RT_PRIORITY_MIN,
-    check_rt_priority,
-    check_slice,
-)
+from companion.sched import RT_PRIORITY_MAX, RT_PRIORITY_MIN, check_rt_priority
 
 _ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -94,7 +90,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--slice-ms",
-        type=_slice_ms,
+        type=slice_ms,
         default=0.0,
         metavar="MS",
         help="ask the kernel for time slices of MS ms (0.1..100), so that the control loop "
@@ -102,19 +98,6 @@ def _parser() -> argparse.ArgumentParser:
         "needed; default 0: the kernel's slices)",
     )
     return p  # fmt: skip
-
-
-def _slice_ms(text: str) -> float:
-    try:
-        ms = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number of milliseconds, got {text!r}"
-        ) from None
-    try:
-        return 1e3 * check_slice(1e-3 * ms)
-    except ValueError as exc:  # out of range
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("time slice: ")) from exc
 
 
 def _rt_priority(text: str) -> int:

@@ -12,6 +12,7 @@ from threadpoolctl import threadpool_limits
 
 from companion.config import ScenarioConfig, load
 from companion.errors import CompanionError, ConfigError
+from companion.sched import check_slice
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -45,6 +46,20 @@ def setup_logging(level: str, tag: str) -> None:
         stream=sys.stderr,
         force=True,
     )
+
+
+def slice_ms(text: str) -> float:
+    """argparse type of ``--slice-ms``: a time slice in ms, 0 for the kernel's default."""
+    try:
+        ms = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of milliseconds, got {text!r}"
+        ) from None
+    try:
+        return 1e3 * check_slice(1e-3 * ms)
+    except ValueError as exc:  # out of range
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("time slice: ")) from exc
 
 
 def load_config(path: str) -> ScenarioConfig:

@@ -23,11 +23,11 @@ slices earlier virtual deadlines, so when it wakes it preempts a task that wants
 instead of queueing behind it; its share of the CPU is unchanged (that is what nice values set).
 That is the case of one control loop beside heavy work on its computer (vision, mapping): under
 three busy loops on two cores, a 5 ms sleep loop's wake-up lateness p99 fell from 2.6-3.1 ms to
-0.23-0.43 ms with 0.1 ms slices (`bench/wakeup.py`, medians of 5 and 7 rounds). It is opt-in because it does not help 25 companions sharing two
-cores with the SITL: they preempt one another and the world instead, and in the 24-follower
-`bench.swarm` CPU per companion rose from 3.9-4.2 % to 4.3-4.9 % and deadline misses from
-0.06-0.44 % to 0.08-7.8 % (four alternating pairs). Older kernels accept the request and ignore
-it, which the summary then says.
+0.23-0.43 ms with 0.1 ms slices (`bench/wakeup.py`, medians of 5 and 7 rounds). It is opt-in
+because it does not help 25 companions sharing two cores with the SITL: they preempt one another
+and the world instead. In the 24-follower `bench.swarm` (``--slice-ms 0.1``, four alternating
+pairs), CPU per companion rose from 3.9-4.2 % to 4.3-4.9 % and deadline misses from 0.06-0.44 %
+to 0.08-7.8 %. Older kernels accept the request and ignore it, which the summary then says.
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ from companion.cli_common import (
     limit_math_threads,
     load_config,
     setup_logging,
+    slice_ms,
 )
 
 
@@ -50,6 +51,13 @@ def _parser() -> argparse.ArgumentParser:
         default=set(),
         type=_vehicle_ids,
         help="comma-separated vehicle ids that use the mavsdk backend, e.g. 1,2",
+    )
+    up.add_argument(
+        "--slice-ms",
+        type=slice_ms,
+        default=0.0,
+        metavar="MS",
+        help="every companion's `companion run --slice-ms` (default 0: the kernel's slices)",
     )
     up.add_argument("--no-plots", action="store_true", help="skip the figures")
 
@@ -131,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             backend=args.backend,
             mavsdk_vehicles=mavsdk_ids,
             plots=not args.no_plots,
+            slice_ms=args.slice_ms,
         )
 
     return guarded(body)

@@ -55,6 +55,7 @@ from companion.formation import formation_directions
 from companion.lifecycle import Phase
 from companion.mavlink_url import default_vehicle_url
 from companion.node import SERIES_COLUMNS, series_path
+from companion.sched import check_slice
 from companion.topology import Schedule
 from sitl.runlog import ReplanRecord, RunLog, RunRecorder, new_run_dir, write_run
 
@@ -310,6 +311,7 @@ class Swarm:
     backend: str
     mavsdk_vehicles: frozenset[int]
     log_level: str = "INFO"
+    slice_ms: float = 0.0  # the companions' --slice-ms (0: the kernel's slices)
     router: Proc | None = None
     sitl: Proc | None = None
     companions: list[Proc] = field(default_factory=list)
@@ -366,6 +368,7 @@ class Swarm:
                     "companion.cli", "run", str(self.scenario), "--vehicle", str(i),
                     "--mavlink", url, "--zenoh", self.cfg.network.router_endpoint,
                     "--backend", backend, "--out", str(self.run_dir / "vehicles"),
+                    *(("--slice-ms", f"{self.slice_ms:g}") if self.slice_ms else ()),
                 ),
                 logs / f"companion-{i}.log",
             )  # fmt: skip
@@ -786,14 +789,20 @@ def run_up(
     backend: str,
     mavsdk_vehicles: set[int] | frozenset[int],
     plots: bool,
+    slice_ms: float = 0.0,
 ) -> int:
-    """`sitl up CONFIG`: the whole swarm on loopback; 0 only if the mission succeeded safely."""
+    """`sitl up CONFIG`: the whole swarm on loopback; 0 only if the mission succeeded safely.
+    ``slice_ms`` is passed to every companion (`companion run --slice-ms`)."""
     n = cfg.n_followers
     bad = sorted(v for v in mavsdk_vehicles if not 0 <= v <= n)
     if bad:
         raise ConfigError(f"--mavsdk-vehicles: expected vehicle ids in 0..{n}, got {bad}")
     if backend not in ("pymavlink", "mavsdk"):
         raise ConfigError(f"--backend: expected pymavlink or mavsdk, got {backend!r}")
+    try:
+        check_slice(1e-3 * slice_ms)
+    except ValueError as exc:
+        raise ConfigError(f"--slice-ms: {exc}") from None
     check_ports(cfg)
     run_dir = new_run_dir(cfg, out_dir)
     print(run_dir, flush=True)
@@ -803,6 +812,7 @@ def run_up(
     swarm = Swarm(
         cfg, run_dir, scenario, backend, frozenset(mavsdk_vehicles),
         log_level=level if level in ("DEBUG", "INFO", "WARNING", "ERROR") else "INFO",
+        slice_ms=slice_ms,
     )  # fmt: skip
     progress = Progress(cfg, run_dir)
     interrupted = False

@@ -36,6 +36,7 @@ import numpy as np
 import pytest
 
 from companion.config import ScenarioConfig, load, with_overrides
+from companion.sched import current_slice_s
 from sitl.batch import simulate
 from sitl.launch import write_scenario
 from sitl.metrics import compute_metrics
@@ -50,6 +51,7 @@ SHORT = ROOT / "configs" / "short.toml"
 PAPER = ROOT / "configs" / "paper.toml"
 FORMATION_MAX_M = 0.7
 ESTIMATOR_FINAL_M = 0.05
+SLICES = current_slice_s() is not None  # this kernel honours custom time slices (6.12+)
 TOLERANCES = {  # |up - batch| over the same window
     "time_to_goal_s": 1.5,
     "formation_error_rms_m": 0.1,
@@ -149,6 +151,8 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
     cfg_path, _ = up_config(tmp_path, SHORT)
     res = sitl_up(cfg_path, tmp_path / "run", "--mavsdk-vehicles", "9", timeout=60)
     assert res.returncode == 2 and "--mavsdk-vehicles" in res.stderr
+    res = sitl_up(cfg_path, tmp_path / "run", "--slice-ms", "0.01", timeout=60)
+    assert res.returncode == 2 and "--slice-ms: expected 0 (the kernel's default)" in res.stderr
 
 
 def test_short_scenario_end_to_end_agrees_with_batch(tmp_path: Path) -> None:
@@ -196,11 +200,15 @@ def test_paper_scenario_end_to_end(tmp_path: Path) -> None:
 
 
 def test_mavsdk_backend_for_one_vehicle(tmp_path: Path) -> None:
-    cfg_path, _ = up_config(tmp_path, SHORT)
+    """Also flies every companion in 0.2 ms time slices (`sitl up --slice-ms`)."""
+    cfg_path, cfg = up_config(tmp_path, SHORT)
     run = tmp_path / "run"
-    res = sitl_up(cfg_path, run, "--no-plots", "--mavsdk-vehicles", "2")
+    res = sitl_up(cfg_path, run, "--no-plots", "--mavsdk-vehicles", "2", "--slice-ms", "0.2")
     assert res.returncode == 0, res.stderr[-3000:]
     _check_bounds(_metrics(run))
+    for i in range(cfg.n_followers + 1):
+        slicing = json.loads((run / "vehicles" / f"vehicle-{i}.json").read_text())["time_slice"]
+        assert slicing == "slice 0.2 ms" if SLICES else slicing.startswith("default slice ("), i
     log2 = (run / "logs" / "companion-2.log").read_text()
     assert "link_mavsdk" in log2 and "link_pymavlink" not in log2
     assert not (run / "vehicles" / "vehicle-2.tlog").exists()  # MAVSDK writes no tlog
