@@ -25,9 +25,10 @@ That is the case of one control loop beside heavy work on its computer (vision, 
 three busy loops on two cores, a 5 ms sleep loop's wake-up lateness p99 fell from 2.6-3.1 ms to
 0.23-0.43 ms with 0.1 ms slices (`bench/wakeup.py`, medians of 5 and 7 rounds). It is opt-in
 because it does not help 25 companions sharing two cores with the SITL: they preempt one another
-and the world instead. In the 24-follower `bench.swarm` (``--slice-ms 0.1``, four alternating
-pairs), CPU per companion rose from 3.9-4.2 % to 4.3-4.9 % and deadline misses from 0.06-0.44 %
-to 0.08-7.8 %. Older kernels accept the request and ignore it, which the summary then says.
+and the world instead. In the 24-follower `bench.swarm` (``--slice-ms 0.1`` against the default,
+seven alternating pairs on a noisy host), the median CPU per companion rose from 4.2 % to 4.8 %
+and the median deadline misses from 0.44 % to 3.9 % (worse in five pairs of seven). Older kernels
+accept the request and ignore it, which the summary then says.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import logging
 import os
 import platform
@@ -163,11 +165,17 @@ def check_slice(seconds: float) -> float:
     return float(seconds)
 
 
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+
+
 def _syscall(index: int) -> tuple[ctypes.CDLL, int] | None:
+    """libc and the number of sched_setattr (index 0) or sched_getattr (1) on this machine."""
     numbers = _SYSCALLS.get(platform.machine())
     if numbers is None or not hasattr(os, "sched_setscheduler"):
         return None
-    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True), numbers[index]
+    return _libc(), numbers[index]
 
 
 def _get_attr() -> _SchedAttr:
@@ -201,8 +209,8 @@ def time_slice(seconds: float) -> str:
     value and policy stay as they are.
 
     Returns what the thread runs in, for the logs and the summary: ``"slice 0.1 ms"``,
-    ``"default slice"``, or ``"default slice (<why not>)"`` when the system could not or would not
-    (one warning)."""
+    ``"default slice"``, or ``"default slice (<why not>)"`` when the system refused (one warning)
+    or its kernel ignores custom slices (one info line)."""
     check_slice(seconds)
     try:
         attr = _get_attr()
