@@ -13,7 +13,9 @@ Per N it reports, from the run folder and a probe:
   followers' tick lateness (start of a tick after its scheduled time) <= 2 ms, during formation
   flight;
 - CPU per companion process: its process CPU time (all threads) over formation flight, % of one
-  core, the mean over companions;
+  core, the mean over companions; and what one follower tick costs, the CPU time of its loop's
+  thread per tick over the whole run (``tick_cpu_p50_ms``, the median over followers), which
+  separates what a tick costs from how long it waited for a core;
 - s(t) end-to-end latency leader -> follower: a Zenoh probe in this process subscribed to every
   ``swarm/<name>/rx/*/0`` (what the router delivers to the followers) records arrival time minus
   the leader's stamp for every message (publish, router, delivery; not the follower's wait for
@@ -246,6 +248,7 @@ def run_size(n: int, work: Path, slice_ms: float = 0.0) -> dict[str, Any]:
     else:
         stall_s = stolen_s = 0.0
     cpu = [s["cpu"]["flight_pct"] for s in summaries if "cpu" in s]
+    tick_cpu = [[s["loop"][f"cpu_p{q}_ms"] for s in summaries[1:]] for q in (50, 99)]
     lat = np.asarray(probe.latency if probe is not None else [], dtype=np.float64)
     age = [s["leader_latency_ms"]["p50"] for s in summaries[1:] if s["leader_latency_ms"]["p50"]]
     p99_late = float(np.percentile(late, 99) * 1e3) if late.size else math.inf
@@ -275,6 +278,10 @@ def run_size(n: int, work: Path, slice_ms: float = 0.0) -> dict[str, Any]:
         "probe_wakeup_p50_ms": None if host["p50"] is None else 1e3 * host["p50"],
         "probe_wakeup_p99_ms": None if host["p99"] is None else 1e3 * host["p99"],
         "cpu_per_companion_pct": float(np.mean(cpu)) if cpu else None,
+        # What a follower tick costs on its own (CPU time of the loop's thread, every tick of
+        # the run), the median over followers: how much of the lateness is the work itself.
+        "tick_cpu_p50_ms": float(np.median(tick_cpu[0])),
+        "tick_cpu_p99_ms": float(np.median(tick_cpu[1])),
         "cpu_leader_pct": summaries[0].get("cpu", {}).get("flight_pct"),
         "cpu_sitl_pct": shell_cpu.get("sitl"),
         "cpu_router_pct": shell_cpu.get("router"),
@@ -360,7 +367,8 @@ def main() -> int:
                 f"(without stalls {'yes' if r['realtime_without_stalls'] else 'no'})  misses "
                 f"{100 * r['deadline_miss_ratio']:.2f} %  lateness p50/p99 "
                 f"{_f(r['tick_lateness_p50_ms'])}/{_f(r['tick_lateness_p99_ms'])} ms  "
-                f"CPU/companion {_f(r['cpu_per_companion_pct'], '.1f')} %  s latency p50/p99 "
+                f"CPU/companion {_f(r['cpu_per_companion_pct'], '.1f')} %  tick CPU p50/p99 "
+                f"{_f(r['tick_cpu_p50_ms'])}/{_f(r['tick_cpu_p99_ms'])} ms  s latency p50/p99 "
                 f"{_f(r['s_latency_p50_ms'])}/{_f(r['s_latency_p99_ms'])} ms  "
                 f"SITL/router CPU {_f(r['cpu_sitl_pct'], '.0f')}/"
                 f"{_f(r['cpu_router_pct'], '.0f')} %  "
@@ -392,6 +400,7 @@ def main() -> int:
                 # Not the criterion: the largest N real time on the ticks that met no stall.
                 "max_realtime_followers_without_stalls": max(ok_quiet) if ok_quiet else 0,
                 "cpu_per_companion_pct": best["cpu_per_companion_pct"],
+                "tick_cpu_p50_ms": best["tick_cpu_p50_ms"],
                 "s_latency_p50_ms": best["s_latency_p50_ms"],
                 "s_latency_p99_ms": best["s_latency_p99_ms"],
                 "tick_lateness_p99_ms": best["tick_lateness_p99_ms"],

@@ -142,11 +142,12 @@ class ManualClock:
 
 @dataclass
 class LoopStats:
-    """What `run_every` measured: tick count, lateness of each start, deadline misses.
+    """What `run_every` measured: tick count, lateness of each start, deadline misses, CPU.
 
     Lateness is how long after its scheduled time a tick started (s). A deadline miss is a tick
     whose work ran past the next tick's scheduled time; the ticks it overlapped are skipped and
-    counted in `skipped`.
+    counted in `skipped`. A tick's CPU time is what the loop's thread used while it ran, which
+    separates what a tick costs from how long it waited for a core.
     """
 
     period_s: float
@@ -156,21 +157,25 @@ class LoopStats:
     max_lateness_s: float = 0.0
     max_duration_s: float = 0.0
     recent_lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+    recent_cpu_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
 
-    def record(self, lateness_s: float, duration_s: float, missed: int) -> None:
+    def record(self, lateness_s: float, duration_s: float, missed: int, cpu_s: float = 0.0) -> None:
         self.ticks += 1
         self.max_lateness_s = max(self.max_lateness_s, lateness_s)
         self.max_duration_s = max(self.max_duration_s, duration_s)
         self.recent_lateness_s.append(lateness_s)
+        self.recent_cpu_s.append(cpu_s)
         if missed > 0:
             self.deadline_misses += 1
             self.skipped += missed
 
     def lateness_percentile_s(self, q: float) -> float:
         """Percentile q in [0, 100] of the recent tick lateness (s); 0 before the first tick."""
-        if not self.recent_lateness_s:
-            return 0.0
-        return float(np.percentile(np.fromiter(self.recent_lateness_s, dtype=float), q))
+        return _percentile(self.recent_lateness_s, q)
+
+    def cpu_percentile_s(self, q: float) -> float:
+        """Percentile q in [0, 100] of the recent ticks' CPU time (s); 0 before the first tick."""
+        return _percentile(self.recent_cpu_s, q)
 
     @property
     def miss_ratio(self) -> float:
@@ -187,7 +192,13 @@ class LoopStats:
             "lateness_p99_ms": 1e3 * self.lateness_percentile_s(99),
             "lateness_max_ms": 1e3 * self.max_lateness_s,
             "duration_max_ms": 1e3 * self.max_duration_s,
+            "cpu_p50_ms": 1e3 * self.cpu_percentile_s(50),
+            "cpu_p99_ms": 1e3 * self.cpu_percentile_s(99),
         }
+
+
+def _percentile(values: deque[float], q: float) -> float:
+    return float(np.percentile(np.fromiter(values, dtype=float), q)) if values else 0.0
 
 
 def phased_start(now: float, period: float, phase: float) -> float:
@@ -219,7 +230,8 @@ async def run_every(
 ) -> LoopStats:
     """Call `tick(t)` every `period` seconds of `clock`, with t the scheduled tick time.
 
-    `tick` may be a plain function or a coroutine function (awaited before the next tick). The
+    `tick` may be a plain function or a coroutine function (awaited before the next tick; its
+    CPU time then includes whatever else the loop's thread ran while it was suspended). The
     first tick is at `start` (default: now); the loop returns once the next tick time would be
     at or after `until` (default: never; cancel the task to stop it). Returns the stats, which
     are also updated in place when passed in.
@@ -235,16 +247,18 @@ async def run_every(
         await clock.sleep_until(t0)
     while (next_t := t0 + k * period) < end:
         began = clock.now()
+        cpu0 = time.thread_time()
         result = tick(next_t)
         if inspect.isawaitable(result):
             await result
+        cpu = time.thread_time() - cpu0
         ended = clock.now()
         # Ticks whose scheduled time passed while this one ran are skipped, not queued.
         due = next_t + period
         missed = math.floor((ended - due) / period) + 1 if ended > due else 0
         if missed and math.isfinite(end):  # only the ticks the loop would still have run
             missed = min(missed, math.ceil((end - t0) / period) - 1 - k)
-        stats.record(max(0.0, began - next_t), ended - began, missed)
+        stats.record(max(0.0, began - next_t), ended - began, missed, cpu)
         if missed and stats.deadline_misses % 100 == 1:  # the first miss, then every 100th
             log.debug(
                 "tick at %.3f overran by %.1f ms (%d skipped, %d misses so far)",

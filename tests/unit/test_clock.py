@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 
 import pytest
 
@@ -252,3 +253,28 @@ def test_run_every_on_a_real_clock_keeps_the_rate() -> None:
 def test_run_every_rejects_a_bad_period() -> None:
     with pytest.raises(ValueError, match="period"):
         asyncio.run(run_every(0.0, ManualClock(), lambda t: None))
+
+
+def test_run_every_records_each_ticks_cpu_time_not_its_wall_time() -> None:
+    """A tick that computes for 20 ms of CPU and one that sleeps 20 ms: only the first costs."""
+
+    def compute() -> None:
+        end = time.thread_time() + 0.02
+        while time.thread_time() < end:
+            pass
+
+    async def main(work: Callable[[], None]) -> LoopStats:
+        clock = ManualClock(0.0)
+        task = asyncio.create_task(run_every(1.0, clock, lambda t: work(), until=3.0))
+        await asyncio.sleep(0)
+        for _ in range(5):
+            await clock.step(1.0)
+        return await task
+
+    busy = asyncio.run(main(compute))
+    idle = asyncio.run(main(lambda: time.sleep(0.02)))
+    assert busy.ticks == idle.ticks == 3
+    assert busy.cpu_percentile_s(50) >= 0.02
+    assert idle.cpu_percentile_s(99) < 0.01
+    assert busy.summary()["cpu_p50_ms"] == pytest.approx(1e3 * busy.cpu_percentile_s(50))
+    assert LoopStats(period_s=1.0).summary()["cpu_p99_ms"] == 0.0  # before the first tick
