@@ -159,7 +159,7 @@ class LoopStats:
     recent_lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     recent_cpu_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
 
-    def record(self, lateness_s: float, duration_s: float, missed: int, cpu_s: float = 0.0) -> None:
+    def record(self, lateness_s: float, duration_s: float, missed: int, cpu_s: float) -> None:
         self.ticks += 1
         self.max_lateness_s = max(self.max_lateness_s, lateness_s)
         self.max_duration_s = max(self.max_duration_s, duration_s)
