@@ -84,7 +84,13 @@ from companion.lifecycle import (
 from companion.obstacles import obstacles_from_config
 from companion.params import Layout, reference_derivatives
 from companion.reference import leader_signal, reconstruct, signal_size
-from companion.sched import check_rt_priority, check_slice, realtime, time_slice
+from companion.sched import (
+    DEFAULT_SLICE,
+    check_rt_priority,
+    check_slice,
+    realtime,
+    time_slice,
+)
 from companion.topology import Schedule
 from companion.tracker import RepulsionField, obstacle_repulsion
 from companion.transport import StatusSample, Transport
@@ -342,7 +348,7 @@ class Companion:
         clock: Clock | None = None,
         out_dir: Path | None = None,
         rt_priority: int | None = None,
-        time_slice: str = "default slice",
+        time_slice: str = DEFAULT_SLICE,
     ) -> None:
         n = cfg.n_followers
         if not 0 <= vehicle_id <= n:
@@ -1120,7 +1126,7 @@ async def run_companion(
         check_slice(slice_s)
     except ValueError as exc:
         raise ConfigError(f"--slice-ms: {exc}") from None
-    slicing = time_slice(slice_s) if slice_s else "default slice"
+    slicing = time_slice(slice_s) if slice_s else DEFAULT_SLICE
     tlog = None
     if out_dir is not None and backend == "pymavlink":
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -44,6 +44,7 @@ import resource
 from collections.abc import Iterator
 
 __all__ = [
+    "DEFAULT_SLICE",
     "RT_PRIORITY_MAX",
     "RT_PRIORITY_MIN",
     "SLICE_MAX_S",
@@ -60,6 +61,7 @@ log = logging.getLogger(__name__)
 
 RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99  # SCHED_FIFO's range on Linux
 SLICE_MIN_S, SLICE_MAX_S = 1e-4, 0.1  # the custom slices EEVDF accepts (it clamps to them)
+DEFAULT_SLICE = "default slice"  # what `time_slice` reports for the kernel's own slices
 
 
 def check_rt_priority(priority: int) -> int:
@@ -173,7 +175,7 @@ def _libc() -> ctypes.CDLL:
 def _syscall(index: int) -> tuple[ctypes.CDLL, int] | None:
     """libc and the number of sched_setattr (index 0) or sched_getattr (1) on this machine."""
     numbers = _SYSCALLS.get(platform.machine())
-    if numbers is None or not hasattr(os, "sched_setscheduler"):
+    if numbers is None or platform.system() != "Linux":
         return None
     return _libc(), numbers[index]
 
@@ -215,7 +217,7 @@ def time_slice(seconds: float) -> str:
     try:
         attr = _get_attr()
         if attr.sched_policy not in _NORMAL_POLICIES:
-            return "default slice (not a normal-policy thread)"
+            return f"{DEFAULT_SLICE} (not a normal-policy thread)"
         attr.size = ctypes.sizeof(attr)
         attr.sched_flags = 0
         attr.sched_runtime = round(seconds * 1e9)
@@ -226,13 +228,13 @@ def time_slice(seconds: float) -> str:
     except OSError as exc:
         why = str(exc.strerror or exc) if exc.errno else str(exc)
         log.warning("time slice left at the kernel's default: %s", why)
-        return f"default slice ({why})"
+        return f"{DEFAULT_SLICE} ({why})"
     if seconds == 0:
-        return "default slice"
+        return DEFAULT_SLICE
     got = current_slice_s()
     if got is None or abs(got - seconds) > 1e-9:
         why = f"Linux {platform.release()} ignores custom slices (they need 6.12+)"
         log.info("time slice left at the kernel's default: %s", why)
-        return f"default slice ({why})"
+        return f"{DEFAULT_SLICE} ({why})"
     log.info("time slice %.3g ms", 1e3 * got)
     return f"slice {1e3 * got:.3g} ms"
