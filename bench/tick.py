@@ -6,12 +6,14 @@ it. Here one follower `companion.node.Companion` of the 24-follower benchmark sc
 this process, alone, on its real estimator, reference, tracker, wire format and logs; its
 network is the in-memory `companion.transport.LoopbackNetwork` (its leader and its in-neighbour
 publish every tick) and its vehicle a `FakeVehicle` that integrates the commanded velocity, so no
-socket is involved. The tick runs twice:
+socket is involved. The follower is put into formation flight directly and its control tick
+(`Companion._tick`, what `companion.clock.run_every` calls) is called by hand. The tick runs twice:
 
 1. **warm**: tick after tick, back to back: the code's own cost;
 2. **paced**: one tick per control period, sleeping in between as the control loop does:
-   the same code after the process slept. On a VM the caches and TLBs have gone cold by then
-   (other vCPUs' guests ran meanwhile), and ``paced_over_warm`` says how much that costs.
+   the same code after the process slept, when its caches and TLB entries have gone cold (other
+   work ran, here or in other guests of the host, or an idle core slept deeply);
+   ``paced_over_warm`` says how much that costs on this machine.
 
 Alongside, the first UDP syscalls a tick makes (a receive, the receive that finds the socket
 empty, a send; what `companion.link_pymavlink` does for telemetry and the setpoint) are timed the
@@ -19,7 +21,8 @@ same two ways (``udp_syscalls_us_*``): the kernel's code goes cold too.
 
 The last line of output is one JSON object with ``tick_cpu_p50_ms_warm``,
 ``tick_cpu_p99_ms_warm``, ``tick_cpu_p50_ms_paced``, ``tick_cpu_p99_ms_paced``,
-``paced_over_warm``, ``udp_syscalls_us_warm`` and ``udp_syscalls_us_paced`` (medians).
+``paced_over_warm`` (ratio of the p50s), ``udp_syscalls_us_warm`` and ``udp_syscalls_us_paced``
+(medians).
 
     .venv/bin/python -m bench.tick [--ticks 3000] [--paced-ticks 400]
 """
@@ -61,7 +64,9 @@ from companion.vehicle_link import (  # noqa: E402
 from companion.wire import Rules, StatusReport  # noqa: E402
 
 N_FOLLOWERS = 24
-VEHICLE = 5  # a follower in the middle of the chain: one in-neighbour, no leader access at times
+# A follower of the chain; it hears its in-neighbour and the leader (the in-memory network does
+# not gate by topology: the tick mixes two inputs, as at a follower with leader access).
+VEHICLE = 5
 STATUS_EVERY = 5  # ticks between the leader's statuses (4 Hz at 20 Hz, as companions send)
 
 
