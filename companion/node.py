@@ -397,7 +397,9 @@ class Companion:
         self._flying_setpoint: Setpoint | None = None
         self._feedforward_ok = True  # the link takes velocity + acceleration setpoints
         self._leader_seen = -math.inf  # stamp of the leader's newest status (followers)
-        self._control_running = False
+        # Set while no control tick runs: the status loop does the status work only then.
+        self._control_idle = asyncio.Event()
+        self._control_idle.set()
         # CPU of this process (all threads) during formation flight, for the benchmark.
         self._cpu_mark: tuple[float, float] | None = None
         self._cpu_flight: tuple[float, float] | None = None
@@ -520,7 +522,7 @@ class Companion:
                 )
             )
             await self._finished.wait()
-        self._control_running = False
+        self._control_idle.set()
         for task in helpers:
             task.cancel()
         if self._landing is not None and not self._landing.done():
@@ -615,7 +617,7 @@ class Companion:
         row[1] = self.sup.phase.code
         self._command(p)
         self.logs.row(row.copy())
-        self._control_running = True
+        self._control_idle.clear()
         self._ticks += 1
         if self._ticks % self._status_every == 0:
             quiet = self.follower is not None and self.sup.phase in _FORMATION
@@ -1016,10 +1018,13 @@ class Companion:
     async def _status_loop(self) -> None:
         """Status until the control loop runs; then its ticks do it, right after their own work,
         so that it never delays a tick (tick lateness is what the followers' timing is judged by).
+        Meanwhile this loop sleeps on `_control_idle` rather than waking 4 times a second for
+        nothing: a process that slept pays ~0.1 ms of CPU for every wake-up on a VM
+        (`bench.tick`), 25 companions at once in `sitl up`.
         """
         while True:
-            if not self._control_running:
-                self._status_work()
+            await self._control_idle.wait()
+            self._status_work()
             await asyncio.sleep(STATUS_PERIOD_S)
 
     def _write_summary(self) -> None:
