@@ -1019,8 +1019,8 @@ class Companion:
         """Status until the control loop runs; then its ticks do it, right after their own work,
         so that it never delays a tick (tick lateness is what the followers' timing is judged by).
         Meanwhile this loop sleeps on `_control_idle` rather than waking 4 times a second for
-        nothing: a process that slept pays ~0.1 ms of CPU for every wake-up on a VM
-        (`bench.tick`), 25 companions at once in `sitl up`.
+        nothing: on the 2-core test VM every wake-up of an idle event loop costs ~0.25 ms of CPU
+        (a process that slept runs cold, `bench.tick`), 25 companions at once in `sitl up`.
         """
         while True:
             await self._control_idle.wait()
